@@ -1,0 +1,259 @@
+"""Writing datasets: one :class:`ShardWriter` per writer process, one :class:`DatasetWriter`
+(the coordinator) that owns the manifest.
+
+A shard is written under a temporary name and renamed into place only when it is closed, so no
+reader ever opens a half-written file. A shard becomes part of the dataset only when the
+coordinator commits its :class:`ShardInfo` to the manifest. Writers on different processes or
+machines need nothing from each other but distinct slots (which fix their file names and
+episode ids).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import hashlib
+import os
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from datasets.errors import DatasetError
+from datasets.manifest import MANIFEST_NAME, Manifest, ShardEntry, check_shard_name
+from datasets.schema import (
+    ACTION_NVEC,
+    DEFAULT_CODEC,
+    DEFAULT_LEVEL,
+    EPISODE_FIELDS,
+    OBS_CHUNK_FRAMES,
+    OBS_SHAPE,
+    STEP_FIELDS,
+    compression_kwargs,
+)
+
+EPISODES_PER_SLOT = 1_000_000  # episode id = slot * EPISODES_PER_SLOT + index in the shard
+TMP_SUFFIX = ".tmp"
+
+
+def shard_file_name(slot: int) -> str:
+    return check_shard_name(f"shard-{slot:06d}.h5")
+
+
+def sha256_of(path: Path, block: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(block):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@dataclasses.dataclass(frozen=True)
+class ShardInfo:
+    """What a closed shard reports to the coordinator."""
+
+    file: str
+    steps: int
+    episodes: int
+    sha256: str
+    bytes: int
+    returns: tuple[float, ...]  # per episode, for progress reports
+
+    def entry(self) -> ShardEntry:
+        return ShardEntry(self.file, self.steps, self.episodes, self.sha256, self.bytes)
+
+
+class EpisodeBuffer:
+    """Collects one episode step by step; a shard writer takes it only once it is whole."""
+
+    def __init__(self, seed: int, policy_id: str):
+        self.seed = int(seed)
+        self.policy_id = policy_id
+        self.obs: list[np.ndarray] = []
+        self.actions: list[np.ndarray] = []
+        self.rewards: list[float] = []
+        self.terminated = False
+        self.truncated = False
+        self.final_obs: np.ndarray | None = None
+
+    def add(self, obs: np.ndarray, action, reward: float, next_obs: np.ndarray, terminated: bool, truncated: bool) -> None:
+        if self.done:
+            raise DatasetError("episode already ended: start a new EpisodeBuffer")
+        self.obs.append(obs)
+        self.actions.append(np.asarray(action, dtype=np.int8))
+        self.rewards.append(float(reward))
+        self.terminated, self.truncated = bool(terminated), bool(truncated)
+        if self.done:
+            self.final_obs = next_obs
+
+    @property
+    def done(self) -> bool:
+        return self.terminated or self.truncated
+
+    def __len__(self) -> int:
+        return len(self.rewards)
+
+    @property
+    def episode_return(self) -> float:
+        return float(np.sum(np.asarray(self.rewards, dtype=np.float64)))
+
+
+class ShardWriter:
+    """Appends whole episodes to one shard file; ``close()`` renames it into place."""
+
+    def __init__(self, directory: Path, slot: int, codec: str = DEFAULT_CODEC, level: int | None = None):
+        self.directory = Path(directory)
+        self.slot = int(slot)
+        self.file = shard_file_name(self.slot)
+        self.path = self.directory / self.file
+        self.tmp_path = self.directory / f".{self.file}{TMP_SUFFIX}"
+        if self.path.exists():
+            raise DatasetError(f"{self.path}: shard already exists; each slot is written once")
+        self._compression = compression_kwargs(codec, level)
+        self._h5 = h5py.File(self.tmp_path, "w", libver="latest")
+        self._h5.attrs["format_version"] = 1
+        self._h5.attrs["codec"] = codec
+        steps = self._h5.create_group("steps")
+        episodes = self._h5.create_group("episodes")
+        self._steps = {}
+        for name, (dtype, shape) in STEP_FIELDS.items():
+            if name == "obs":
+                kw = dict(chunks=(OBS_CHUNK_FRAMES, *shape), **self._compression)
+            else:
+                kw = dict(chunks=(4096, *shape))
+            self._steps[name] = steps.create_dataset(name, shape=(0, *shape), maxshape=(None, *shape), dtype=dtype, **kw)
+        self._episodes = {}
+        for name, (dtype, shape) in EPISODE_FIELDS.items():
+            if name == "final_obs":
+                kw = dict(chunks=(1, *shape), **self._compression)
+            else:
+                kw = dict(chunks=(1024, *shape))
+            self._episodes[name] = episodes.create_dataset(
+                name, shape=(0, *shape), maxshape=(None, *shape), dtype=dtype, **kw
+            )
+        self.steps = 0
+        self.returns: list[float] = []
+
+    @property
+    def episodes(self) -> int:
+        return len(self.returns)
+
+    def add_episode(self, episode: EpisodeBuffer) -> int:
+        """Append a whole episode. Returns its dataset-unique id."""
+        if not episode.done or episode.final_obs is None:
+            raise DatasetError(f"{self.tmp_path}: refusing an unfinished episode ({len(episode)} steps, not ended)")
+        if self.episodes >= EPISODES_PER_SLOT:
+            raise DatasetError(f"{self.tmp_path}: shard is full ({EPISODES_PER_SLOT} episodes); open a new slot")
+        n = len(episode)
+        obs = np.stack(episode.obs).astype(np.uint8, copy=False)
+        actions = np.stack(episode.actions)
+        if obs.shape != (n, *OBS_SHAPE):
+            raise DatasetError(f"observations have shape {obs.shape[1:]}, expected {OBS_SHAPE}")
+        if actions.shape != (n, len(ACTION_NVEC)) or (actions < 0).any() or (actions >= np.array(ACTION_NVEC)).any():
+            raise DatasetError(f"actions must be (T, 4) with values below {ACTION_NVEC}")
+        terminated = np.zeros(n, dtype=bool)
+        truncated = np.zeros(n, dtype=bool)
+        terminated[-1], truncated[-1] = episode.terminated, episode.truncated
+        columns = {
+            "obs": obs,
+            "action": actions,
+            "reward": np.asarray(episode.rewards, dtype=np.float32),
+            "terminated": terminated,
+            "truncated": truncated,
+        }
+        start = self.steps
+        for name, values in columns.items():
+            ds = self._steps[name]
+            ds.resize(start + n, axis=0)
+            ds[start : start + n] = values
+        episode_id = self.slot * EPISODES_PER_SLOT + self.episodes
+        row = {
+            "id": episode_id,
+            "start": start,
+            "length": n,
+            "return": episode.episode_return,
+            "seed": episode.seed,
+            "policy_id": episode.policy_id,
+            "final_obs": np.asarray(episode.final_obs, dtype=np.uint8),
+        }
+        e = self.episodes
+        for name, value in row.items():
+            ds = self._episodes[name]
+            ds.resize(e + 1, axis=0)
+            ds[e] = value
+        self.steps += n
+        self.returns.append(row["return"])
+        return episode_id
+
+    def close(self) -> ShardInfo:
+        """Finish the file and rename it into place. The shard is not in the dataset until committed."""
+        self._h5.close()
+        os.replace(self.tmp_path, self.path)
+        return ShardInfo(
+            file=self.file,
+            steps=self.steps,
+            episodes=self.episodes,
+            sha256=sha256_of(self.path),
+            bytes=self.path.stat().st_size,
+            returns=tuple(self.returns),
+        )
+
+    def abort(self) -> None:
+        """Drop everything written to this shard (used on cancellation)."""
+        try:
+            self._h5.close()
+        finally:
+            self.tmp_path.unlink(missing_ok=True)
+
+    def __enter__(self) -> "ShardWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.abort()
+
+
+class DatasetWriter:
+    """The coordinator: creates the dataset directory and commits closed shards to the manifest."""
+
+    def __init__(self, directory: Path, manifest: Manifest):
+        self.directory = Path(directory)
+        self.manifest = manifest
+
+    @classmethod
+    def create(
+        cls,
+        directory: Path,
+        *,
+        env: dict[str, Any],
+        policy: dict[str, Any],
+        seeds: dict[str, Any],
+        codec: str = DEFAULT_CODEC,
+        level: int | None = None,
+        extra: dict[str, Any] | None = None,
+    ) -> "DatasetWriter":
+        directory = Path(directory)
+        compression_kwargs(codec, level)  # validates the codec name
+        if (directory / MANIFEST_NAME).exists():
+            raise DatasetError(f"{directory / MANIFEST_NAME}: a dataset already exists here; choose a new directory")
+        directory.mkdir(parents=True, exist_ok=True)
+        manifest = Manifest(
+            env=env,
+            policy=policy,
+            seeds=seeds,
+            codec={"name": codec, "level": DEFAULT_LEVEL[codec] if level is None else level},
+            created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            extra=extra or {},
+        )
+        manifest.save(directory)
+        return cls(directory, manifest)
+
+    def shard_writer(self, slot: int) -> ShardWriter:
+        return ShardWriter(self.directory, slot, self.manifest.codec["name"], self.manifest.codec["level"])
+
+    def commit(self, info: ShardInfo) -> None:
+        if any(s.file == info.file for s in self.manifest.shards):
+            raise DatasetError(f"{self.directory / info.file}: shard already committed")
+        self.manifest.shards.append(info.entry())
+        self.manifest.save(self.directory)

@@ -1,0 +1,186 @@
+"""The ``corridor`` command line. Each subcommand builds a frozen config and calls ``run``."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+app = typer.Typer(help="corridor: data generation and offline training for ViZDoom Deadly Corridor.", no_args_is_help=True)
+dataset_app = typer.Typer(help="Inspect, verify and export trajectory datasets.", no_args_is_help=True)
+appo_app = typer.Typer(help="Train the APPO expert with Sample Factory.", no_args_is_help=True)
+app.add_typer(dataset_app, name="dataset")
+app.add_typer(appo_app, name="appo")
+
+
+class Codec(str, Enum):
+    zstd = "zstd"
+    lz4 = "lz4"
+    gzip = "gzip"
+    none = "none"
+
+
+class ExportFormat(str, Enum):
+    minari = "minari"
+
+
+def _fail(message: str, code: int = 1) -> None:
+    typer.secho(message, fg=typer.colors.RED, err=True)
+    raise typer.Exit(code)
+
+
+@dataset_app.command("info")
+def dataset_info(
+    directory: Annotated[Path, typer.Argument(help="dataset directory (holds manifest.json)")],
+    as_json: Annotated[bool, typer.Option("--json", help="print JSON instead of text")] = False,
+) -> None:
+    """Episodes, steps, return statistics, size on disk, compression and provenance."""
+    from datasets import DatasetError, TrajectoryDataset
+
+    try:
+        with TrajectoryDataset.open(directory, strict=False) as ds:
+            summary = ds.summary()
+    except DatasetError as exc:
+        _fail(str(exc))
+    if as_json:
+        typer.echo(json.dumps(summary, indent=2))
+        return
+    r, ln = summary["return"], summary["length"]
+    lines = [
+        f"dataset      {summary['path']}",
+        f"episodes     {summary['episodes']}    steps {summary['steps']}    shards {summary['shards']}",
+    ]
+    if r:
+        lines.append(
+            f"return       mean {r['mean']:.3f}  std {r['std']:.3f}  min {r['min']:.3f}  max {r['max']:.3f}  "
+            f"p5/p25/p50/p75/p95 {r['p5']:.2f}/{r['p25']:.2f}/{r['p50']:.2f}/{r['p75']:.2f}/{r['p95']:.2f}"
+        )
+        lines.append(f"length       mean {ln['mean']:.1f}  min {ln['min']:.0f}  max {ln['max']:.0f}")
+    ratio = summary["compression_ratio"]
+    lines.append(
+        f"on disk      {summary['bytes_on_disk'] / 1e6:.1f} MB  (raw {summary['raw_bytes'] / 1e6:.1f} MB, "
+        f"ratio {ratio:.2f}x, codec {summary['codec']['name']})" if ratio else "on disk      0 MB"
+    )
+    prov = summary["provenance"]
+    lines.append(f"policy       {prov['policy'].get('id')}  sha256 {prov['policy'].get('sha256')}")
+    lines.append(f"env          {prov['env'].get('id')}  versions {prov['env'].get('versions')}")
+    lines.append(f"seeds        {prov['seeds']}")
+    lines.append(f"created      {prov['created']}")
+    for skipped in summary["skipped_shards"]:
+        lines.append(f"SKIPPED      {skipped}")
+    typer.echo("\n".join(lines))
+
+
+@dataset_app.command("verify")
+def dataset_verify(
+    directory: Annotated[Path, typer.Argument(help="dataset directory (holds manifest.json)")],
+    checksums: Annotated[bool, typer.Option(help="check every shard's SHA-256")] = True,
+) -> None:
+    """Check checksums, schema and episode boundaries; exit 1 naming each bad file."""
+    from datasets import verify_dataset
+
+    report = verify_dataset(directory, checksums=checksums)
+    if report.ok:
+        typer.echo(f"OK: {report.shards_checked} shards, {report.episodes} episodes, {report.steps} steps")
+        return
+    for file, reason in report.problems:
+        typer.secho(f"BAD {file}: {reason}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(1)
+
+
+@dataset_app.command("export")
+def dataset_export(
+    directory: Annotated[Path, typer.Argument(help="dataset directory to export")],
+    out: Annotated[Path, typer.Option(help="root folder of exported datasets (MINARI_DATASETS_PATH)")],
+    dataset_id: Annotated[str, typer.Option(help="Minari id, e.g. corridor/deadly-corridor-random-v0")],
+    format: Annotated[ExportFormat, typer.Option(help="export format")] = ExportFormat.minari,
+) -> None:
+    """Write the dataset in another library's format (Minari's HDF5 layout)."""
+    from datasets import DatasetError, TrajectoryDataset
+    from datasets.minari_export import export_minari
+
+    try:
+        with TrajectoryDataset.open(directory) as ds:
+            path = export_minari(ds, out, dataset_id)
+    except DatasetError as exc:
+        _fail(str(exc))
+    typer.echo(f"exported to {path}  (load with MINARI_DATASETS_PATH={out} minari.load_dataset({dataset_id!r}))")
+
+
+@app.command("rollout")
+def rollout(
+    out: Annotated[Path, typer.Option(help="dataset directory to create")],
+    steps: Annotated[int, typer.Option(help="stop once this many steps of whole episodes are committed")],
+    policy: Annotated[str, typer.Option(help="policy: 'random'")] = "random",
+    seed: Annotated[int, typer.Option(help="job seed (fixes every episode)")] = 0,
+    codec: Annotated[Codec, typer.Option(help="observation compression")] = Codec.zstd,
+    shard_steps: Annotated[int, typer.Option(help="steps per shard file")] = 20_000,
+) -> None:
+    """Play whole episodes and write them into a sharded dataset."""
+    from tqdm import tqdm
+
+    from datasets import DatasetError
+    from workers.rollout import RolloutConfig, run
+
+    try:
+        config = RolloutConfig(out=out, steps=steps, policy=policy, seed=seed, codec=codec.value, shard_steps=shard_steps)
+    except ValueError as exc:
+        _fail(str(exc), 2)
+    bar = tqdm(total=steps, unit="step", dynamic_ncols=True)
+    start = time.perf_counter()
+
+    def on_episode(progress) -> None:
+        bar.update(min(progress.steps, steps) - bar.n)
+        bar.set_postfix(episodes=progress.episodes, mean_return=f"{progress.mean_return:.2f}",
+                        sps=f"{progress.steps / (time.perf_counter() - start):.0f}")
+
+    try:
+        result = run(config, on_episode)
+    except DatasetError as exc:
+        _fail(str(exc))
+    except KeyboardInterrupt:
+        bar.close()
+        _fail(f"interrupted: every whole episode written so far is committed in {out}", 130)
+    bar.close()
+    typer.echo(f"wrote {result.episodes} episodes, {result.steps} steps to {out} (mean return {result.mean_return:.3f})")
+
+
+@appo_app.command("train")
+def appo_train(
+    frames: Annotated[int, typer.Option(help="train until this many env frames (4 per agent step)")],
+    out: Annotated[Path, typer.Option(help="Sample Factory train_dir")],
+    resume: Annotated[bool, typer.Option(help="continue the experiment in --out")] = False,
+    workers: Annotated[int, typer.Option(help="rollout worker processes")] = 2,
+    envs_per_worker: Annotated[int, typer.Option(help="environments per worker (even)")] = 8,
+    batch_size: Annotated[int, typer.Option(help="learner batch size")] = 1024,
+    device: Annotated[str, typer.Option(help="auto, cpu or gpu")] = "auto",
+    seed: Annotated[Optional[int], typer.Option(help="Sample Factory seed")] = None,
+) -> None:
+    """Train APPO on doom_deadly_corridor with Sample Factory 2.1.1."""
+    from workers.appo import AppoTrainConfig, train
+
+    try:
+        config = AppoTrainConfig(frames=frames, out=out, resume=resume, workers=workers,
+                                 envs_per_worker=envs_per_worker, batch_size=batch_size, device=device, seed=seed)
+        status = train(config)
+    except (ValueError, FileExistsError, FileNotFoundError) as exc:
+        _fail(str(exc), 2)
+    raise typer.Exit(status)
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        app()
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Offline training of Decision Transformers on corridor datasets (not built yet)."""
