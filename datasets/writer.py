@@ -132,12 +132,21 @@ class ShardWriter:
             self._episodes[name] = episodes.create_dataset(
                 name, shape=(0, *shape), maxshape=(None, *shape), dtype=dtype, **kw
             )
-        self.steps = 0
-        self.returns: list[float] = []
+        # (length, return) of each whole episode written; one append per episode, so an
+        # interruption anywhere leaves it describing exactly the whole episodes on disk.
+        self._written: list[tuple[int, float]] = []
 
     @property
     def episodes(self) -> int:
-        return len(self.returns)
+        return len(self._written)
+
+    @property
+    def steps(self) -> int:
+        return sum(n for n, _ in self._written)
+
+    @property
+    def returns(self) -> list[float]:
+        return [r for _, r in self._written]
 
     def add_episode(self, episode: EpisodeBuffer) -> int:
         """Append a whole episode. Returns its dataset-unique id."""
@@ -182,17 +191,23 @@ class ShardWriter:
             ds = self._episodes[name]
             ds.resize(e + 1, axis=0)
             ds[e] = value
-        self.steps += n
-        self.returns.append(row["return"])
+        self._written.append((n, row["return"]))
         return episode_id
 
     def close(self) -> ShardInfo:
         """Finish the file and rename it into place. The shard is not in the dataset until committed."""
+        # An interruption inside add_episode may have grown some columns already: cut every
+        # column back to the last whole episode so the shard is always consistent.
+        steps = self.steps
+        for ds in self._steps.values():
+            ds.resize(steps, axis=0)
+        for ds in self._episodes.values():
+            ds.resize(self.episodes, axis=0)
         self._h5.close()
         os.replace(self.tmp_path, self.path)
         return ShardInfo(
             file=self.file,
-            steps=self.steps,
+            steps=steps,
             episodes=self.episodes,
             sha256=sha256_of(self.path),
             bytes=self.path.stat().st_size,

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import logging
+import signal
 import sys
+import threading
 import time
 from enum import Enum
 from pathlib import Path
@@ -140,14 +142,17 @@ def rollout(
         bar.set_postfix(episodes=progress.episodes, mean_return=f"{progress.mean_return:.2f}",
                         sps=f"{progress.steps / (time.perf_counter() - start):.0f}")
 
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGINT, lambda *_: stop.set())  # first Ctrl-C: stop cleanly
     try:
-        result = run(config, on_episode)
+        result = run(config, on_episode, stop)
     except DatasetError as exc:
         _fail(str(exc))
-    except KeyboardInterrupt:
+    finally:
+        signal.signal(signal.SIGINT, previous)
         bar.close()
-        _fail(f"interrupted: every whole episode written so far is committed in {out}", 130)
-    bar.close()
+    if result.cancelled:
+        _fail(f"interrupted: {result.episodes} whole episodes ({result.steps} steps) are committed in {out}", 130)
     typer.echo(f"wrote {result.episodes} episodes, {result.steps} steps to {out} (mean return {result.mean_return:.3f})")
 
 

@@ -2,20 +2,22 @@
 
 Stepping (the environment), acting (a policy callable) and writing (a shard writer) stay separate
 so the Ray rollout actors can reuse each part. Episodes are whole: the job stops once at least
-``steps`` steps of complete episodes are committed; on interruption the finished episodes of the
-open shard are committed and the episode in progress is dropped.
+``steps`` steps of complete episodes are committed. Cancellation is cooperative: setting the
+``stop`` event (the CLI does it on Ctrl-C) ends the job between two environment steps, commits the
+whole episodes of the open shard and drops the episode in progress.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import threading
 from pathlib import Path
 from typing import Callable, Protocol
 
 import numpy as np
 
-from datasets import DatasetWriter, EpisodeBuffer, ShardInfo
+from datasets import DatasetWriter, EpisodeBuffer, ShardWriter
 from datasets.schema import CODECS, DEFAULT_CODEC
 from workers.env import ACTION_NVEC, DeadlyCorridorEnv, env_manifest
 
@@ -83,17 +85,23 @@ class RolloutProgress:
     steps: int = 0
     episodes: int = 0
     returns: list[float] = dataclasses.field(default_factory=list)
+    cancelled: bool = False
 
     @property
     def mean_return(self) -> float:
         return float(np.mean(self.returns)) if self.returns else float("nan")
 
 
-def play_episode(env: DeadlyCorridorEnv, policy: Policy, seed: int) -> EpisodeBuffer:
+def play_episode(
+    env: DeadlyCorridorEnv, policy: Policy, seed: int, stop: threading.Event | None = None
+) -> EpisodeBuffer | None:
+    """One whole episode, or None if ``stop`` was set before it ended."""
     episode = EpisodeBuffer(seed=seed, policy_id=policy.policy_id)
     policy.reset()
     obs, _ = env.reset(seed=seed)
     while not episode.done:
+        if stop is not None and stop.is_set():
+            return None
         action = policy(obs)
         next_obs, reward, terminated, truncated, _ = env.step(action)
         episode.add(obs, action, reward, next_obs, terminated, truncated)
@@ -101,7 +109,12 @@ def play_episode(env: DeadlyCorridorEnv, policy: Policy, seed: int) -> EpisodeBu
     return episode
 
 
-def run(config: RolloutConfig, on_episode: Callable[[RolloutProgress], None] | None = None) -> RolloutProgress:
+def run(
+    config: RolloutConfig,
+    on_episode: Callable[[RolloutProgress], None] | None = None,
+    stop: threading.Event | None = None,
+) -> RolloutProgress:
+    """Play and write episodes until ``config.steps`` are committed or ``stop`` is set."""
     policy = RandomPolicy(config.seed)
     dataset = DatasetWriter.create(
         config.out,
@@ -115,17 +128,18 @@ def run(config: RolloutConfig, on_episode: Callable[[RolloutProgress], None] | N
     slot = 0
     writer = dataset.shard_writer(slot)
 
-    def commit(w) -> ShardInfo | None:
+    def commit(w: ShardWriter) -> None:
         if w.episodes == 0:
             w.abort()
-            return None
-        info = w.close()
-        dataset.commit(info)
-        return info
+        else:
+            dataset.commit(w.close())
 
     try:
         while progress.steps < config.steps:
-            episode = play_episode(env, policy, episode_seed(config.seed, 0, progress.episodes))
+            episode = play_episode(env, policy, episode_seed(config.seed, 0, progress.episodes), stop)
+            if episode is None:
+                progress.cancelled = True
+                break
             writer.add_episode(episode)
             progress.steps += len(episode)
             progress.episodes += 1
@@ -136,11 +150,10 @@ def run(config: RolloutConfig, on_episode: Callable[[RolloutProgress], None] | N
                 writer = dataset.shard_writer(slot)
             if on_episode is not None:
                 on_episode(progress)
-    except BaseException:
-        # Keep every whole episode already written; the one in progress is dropped.
         commit(writer)
+    except BaseException:
+        writer.abort()  # an error mid-shard: the committed shards stand, this one is dropped
         raise
     finally:
         env.close()
-    commit(writer)
     return progress

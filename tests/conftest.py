@@ -1,0 +1,75 @@
+"""Shared fixtures: real ViZDoom episodes written into real HDF5 datasets in temporary folders."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+CORRIDOR = [str(Path(sys.executable).with_name("corridor"))]
+
+
+def run_cli(*args: str, check: bool = True, timeout: float = 300, **kw) -> subprocess.CompletedProcess:
+    """The real CLI in a subprocess, as a user runs it."""
+    proc = subprocess.run([*CORRIDOR, *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=REPO, **kw)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"corridor {' '.join(map(str, args))} exited {proc.returncode}\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+@pytest.fixture(scope="session")
+def random_dataset(tmp_path_factory) -> Path:
+    """~900 steps of random-policy Deadly Corridor in 3 shards, written by the real rollout."""
+    from workers.rollout import RolloutConfig, run
+
+    out = tmp_path_factory.mktemp("data") / "random"
+    run(RolloutConfig(out=out, steps=900, seed=7, shard_steps=300))
+    return out
+
+
+@pytest.fixture()
+def dataset_copy(random_dataset, tmp_path) -> Path:
+    """A private copy to damage."""
+    import shutil
+
+    dst = tmp_path / "copy"
+    shutil.copytree(random_dataset, dst)
+    return dst
+
+
+def synthetic_episode(length: int, seed: int, rewards=None):
+    """An EpisodeBuffer of given length with distinct frames (frame t is filled with t % 251)."""
+    from datasets import EpisodeBuffer
+
+    rng = np.random.default_rng(seed)
+    ep = EpisodeBuffer(seed=seed, policy_id="synthetic")
+    rewards = rng.normal(0, 0.1, size=length) if rewards is None else rewards
+    for t in range(length):
+        obs = np.full((3, 72, 128), t % 251, np.uint8)
+        nxt = np.zeros((3, 72, 128), np.uint8)
+        ep.add(obs, rng.integers(0, (3, 3, 3, 2)), rewards[t], nxt, t == length - 1, False)
+    return ep
+
+
+def write_synthetic(directory: Path, lengths_per_shard: list[list[int]], codec: str = "zstd") -> Path:
+    from datasets import DatasetWriter
+
+    writer = DatasetWriter.create(directory, env={"id": "synthetic"}, policy={"id": "synthetic"}, seeds={}, codec=codec)
+    k = 0
+    for slot, lengths in enumerate(lengths_per_shard):
+        w = writer.shard_writer(slot)
+        for n in lengths:
+            w.add_episode(synthetic_episode(n, seed=k))
+            k += 1
+        writer.commit(w.close())
+    return directory
+
+
+@pytest.fixture(autouse=True)
+def _no_proxy_env(monkeypatch):
+    os.environ.setdefault("PYTHONHASHSEED", "0")

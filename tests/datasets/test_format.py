@@ -1,0 +1,206 @@
+"""The dataset format: round trips, manifest, verify, and every kind of bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import h5py
+import numpy as np
+import pytest
+
+from conftest import run_cli, synthetic_episode, write_synthetic
+from datasets import DatasetError, DatasetWriter, ManifestError, ShardError, TrajectoryDataset, verify_dataset
+from datasets.writer import sha256_of
+from workers.env import DeadlyCorridorEnv
+from workers.rollout import RandomPolicy, play_episode
+
+
+def _hashes(directory):
+    return {p.name: sha256_of(p) for p in sorted(directory.iterdir()) if p.is_file()}
+
+
+@pytest.mark.parametrize("codec", ["zstd", "lz4", "gzip", "none"])
+def test_real_episodes_round_trip_with_every_codec(tmp_path, codec):
+    env = DeadlyCorridorEnv()
+    episodes = [play_episode(env, RandomPolicy(s), seed=100 + s) for s in range(2)]
+    env.close()
+    writer = DatasetWriter.create(tmp_path / codec, env={"id": "x"}, policy={"id": "random"}, seeds={}, codec=codec)
+    w = writer.shard_writer(0)
+    ids = [w.add_episode(ep) for ep in episodes]
+    writer.commit(w.close())
+    with TrajectoryDataset.open(tmp_path / codec) as ds:
+        assert ds.num_episodes == 2 and ds.num_steps == sum(len(e) for e in episodes)
+        assert ds.episode_ids.tolist() == ids
+        for src, got in zip(episodes, ds.iter_episodes()):
+            assert np.array_equal(got.obs, np.stack(src.obs))
+            assert np.array_equal(got.actions, np.stack(src.actions))
+            assert np.allclose(got.rewards, src.rewards)
+            assert got.terminated[-1] == src.terminated and got.truncated[-1] == src.truncated
+            assert not got.terminated[:-1].any() and not got.truncated[:-1].any()
+            assert np.array_equal(got.final_obs, src.final_obs)
+            assert got.seed == src.seed and got.policy_id == "random"
+            assert got.episode_return == pytest.approx(src.episode_return, abs=1e-5)
+        h5 = ds.shards[0].h5["steps/obs"]
+        assert h5.chunks == (16, 3, 72, 128)
+        assert (h5._filters != {}) == (codec != "none")
+
+
+def test_manifest_records_provenance_and_shards(random_dataset):
+    manifest = json.loads((random_dataset / "manifest.json").read_text())
+    assert manifest["format_version"] == 1
+    assert manifest["env"]["id"] == "corridor/DeadlyCorridor-v0"
+    assert set(manifest["env"]["versions"]) >= {"vizdoom", "sample-factory", "corridor"}
+    assert manifest["policy"]["id"] == "random" and manifest["seeds"]["job_seed"] == 7
+    assert manifest["codec"] == {"name": "zstd", "level": 3}
+    assert len(manifest["shards"]) >= 3
+    for s in manifest["shards"]:
+        path = random_dataset / s["file"]
+        assert sha256_of(path) == s["sha256"] and path.stat().st_size == s["bytes"]
+    with TrajectoryDataset.open(random_dataset) as ds:
+        assert ds.num_steps == sum(s["steps"] for s in manifest["shards"]) >= 900
+        assert len(set(ds.episode_ids.tolist())) == ds.num_episodes
+        assert np.allclose(np.add.reduceat(ds.rewards.astype(np.float64), ds.episode_starts), ds.episode_returns, atol=1e-5)
+
+
+def test_verify_passes_on_a_fresh_dataset(random_dataset):
+    report = verify_dataset(random_dataset)
+    assert report.ok, report.problems
+    proc = run_cli("dataset", "verify", random_dataset)
+    assert proc.stdout.startswith("OK:")
+
+
+def test_info_prints_statistics(random_dataset):
+    summary = json.loads(run_cli("dataset", "info", random_dataset, "--json").stdout)
+    with TrajectoryDataset.open(random_dataset) as ds:
+        assert summary["episodes"] == ds.num_episodes and summary["steps"] == ds.num_steps
+        assert summary["return"]["mean"] == pytest.approx(ds.episode_returns.mean())
+        assert summary["return"]["p50"] == pytest.approx(np.median(ds.episode_returns))
+    assert summary["compression_ratio"] > 1.2  # zstd on real frames
+    assert summary["bytes_on_disk"] == sum(p.stat().st_size for p in random_dataset.glob("shard-*.h5"))
+    text = run_cli("dataset", "info", random_dataset).stdout
+    assert "return" in text and "ratio" in text and "random" in text
+
+
+def _shard(directory, i):
+    return sorted(directory.glob("shard-*.h5"))[i]
+
+
+def test_truncated_shard(dataset_copy):
+    bad = _shard(dataset_copy, 1)
+    with open(bad, "r+b") as f:
+        f.truncate(bad.stat().st_size // 2)
+    with pytest.raises(ShardError, match=bad.name) as exc:
+        TrajectoryDataset.open(dataset_copy)
+    assert "truncated" in str(exc.value)
+    with TrajectoryDataset.open(dataset_copy, strict=False) as ds:  # the others stay readable
+        assert len(ds.shards) == 2 and len(ds.skipped) == 1
+        assert ds.episode(0).obs.shape[1:] == (3, 72, 128)
+    proc = run_cli("dataset", "verify", dataset_copy, check=False)
+    assert proc.returncode == 1 and bad.name in proc.stderr and "truncated" in proc.stderr
+
+
+def test_tampered_shard_is_caught_by_checksum(dataset_copy):
+    bad = _shard(dataset_copy, 0)
+    with h5py.File(bad, "r+") as f:  # same size, different content
+        f["steps/reward"][0] += 1.0
+    proc = run_cli("dataset", "verify", dataset_copy, check=False)
+    assert proc.returncode == 1
+    assert f"{bad.name}: checksum mismatch" in proc.stderr
+    assert "stored return differs" in proc.stderr
+    assert _shard(dataset_copy, 1).name not in proc.stderr
+
+
+def test_missing_shard(dataset_copy):
+    gone = _shard(dataset_copy, 2)
+    gone.unlink()
+    with pytest.raises(ShardError, match=f"{gone.name}: missing"):
+        TrajectoryDataset.open(dataset_copy)
+    report = verify_dataset(dataset_copy)
+    assert [p[0].endswith(gone.name) for p in report.problems] == [True]
+
+
+def test_unknown_manifest_version(dataset_copy):
+    path = dataset_copy / "manifest.json"
+    obj = json.loads(path.read_text())
+    obj["format_version"] = 99
+    path.write_text(json.dumps(obj))
+    with pytest.raises(ManifestError, match="unknown format version 99.*versions \\[1\\]") as exc:
+        TrajectoryDataset.open(dataset_copy)
+    assert exc.value.path == path
+    assert run_cli("dataset", "verify", dataset_copy, check=False).returncode == 1
+
+
+def test_shard_listed_twice(dataset_copy):
+    path = dataset_copy / "manifest.json"
+    obj = json.loads(path.read_text())
+    obj["shards"].append(obj["shards"][0])
+    path.write_text(json.dumps(obj))
+    with pytest.raises(ManifestError, match=f"shard {obj['shards'][0]['file']} is listed twice"):
+        TrajectoryDataset.open(dataset_copy)
+
+
+def test_shard_name_that_is_a_path_is_refused(dataset_copy):
+    path = dataset_copy / "manifest.json"
+    obj = json.loads(path.read_text())
+    obj["shards"][0]["file"] = "../../etc/passwd"
+    path.write_text(json.dumps(obj))
+    with pytest.raises(ManifestError, match="invalid shard file name"):
+        TrajectoryDataset.open(dataset_copy)
+
+
+def test_leftover_temporary_file_is_ignored_by_readers_and_named_by_verify(dataset_copy):
+    from datasets import ShardWriter
+
+    crashed = ShardWriter(dataset_copy, slot=42)
+    crashed.add_episode(synthetic_episode(5, seed=1))
+    crashed._h5.flush()  # a writer killed here leaves its temporary file behind
+    with TrajectoryDataset.open(dataset_copy) as ds:
+        assert len(ds.shards) == 3
+    report = verify_dataset(dataset_copy)
+    assert len(report.problems) == 1
+    assert report.problems[0][0].endswith(".shard-000042.h5.tmp") and "leftover temporary file" in report.problems[0][1]
+    crashed.abort()
+    assert verify_dataset(dataset_copy).ok
+
+
+def test_readers_never_modify_data(dataset_copy):
+    before = _hashes(dataset_copy)
+    with TrajectoryDataset.open(dataset_copy) as ds:
+        ds.load_into_memory()
+        list(ds.iter_episodes())
+        ds.summary()
+    verify_dataset(dataset_copy)
+    run_cli("dataset", "info", dataset_copy)
+    assert _hashes(dataset_copy) == before
+
+
+def test_writer_refuses_unfinished_episode_and_existing_dataset(tmp_path):
+    write_synthetic(tmp_path / "d", [[5]])
+    with pytest.raises(DatasetError, match="a dataset already exists"):
+        DatasetWriter.create(tmp_path / "d", env={}, policy={}, seeds={})
+    from datasets import EpisodeBuffer, ShardWriter
+
+    ep = EpisodeBuffer(seed=0, policy_id="p")
+    ep.add(np.zeros((3, 72, 128), np.uint8), (0, 0, 0, 0), 0.0, None, False, False)
+    w = ShardWriter(tmp_path / "d", slot=1)
+    with pytest.raises(DatasetError, match="unfinished episode"):
+        w.add_episode(ep)
+    w.abort()
+    assert not any(p.name.endswith(".tmp") for p in (tmp_path / "d").iterdir())
+    with pytest.raises(ValueError, match="unknown codec 'brotli'; choose one of zstd, lz4, gzip, none"):
+        DatasetWriter.create(tmp_path / "e", env={}, policy={}, seeds={}, codec="brotli")
+
+
+def test_episode_ids_unique_across_concurrent_writers(tmp_path):
+    """Two writers (as two rollout actors would) write slots side by side; the coordinator commits both."""
+    writer = DatasetWriter.create(tmp_path / "d", env={}, policy={"id": "p"}, seeds={})
+    a, b = writer.shard_writer(0), writer.shard_writer(1)
+    for k in range(3):
+        a.add_episode(synthetic_episode(4, seed=k))
+        b.add_episode(synthetic_episode(6, seed=10 + k))
+    for w in (b, a):
+        writer.commit(w.close())
+    with TrajectoryDataset.open(tmp_path / "d") as ds:
+        assert ds.num_episodes == 6 and len(set(ds.episode_ids.tolist())) == 6
+    assert verify_dataset(tmp_path / "d").ok

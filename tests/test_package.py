@@ -1,0 +1,66 @@
+"""Packaging facts: the `datasets` name, the import direction, and --help on every subcommand."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import REPO, run_cli
+
+PACKAGES = ("datasets", "workers", "training", "services")
+# what each package may import from the project (STYLE.md: services -> training, workers -> datasets)
+ALLOWED = {
+    "datasets": {"datasets"},
+    "workers": {"workers", "datasets"},
+    "training": {"training", "datasets"},
+    "services": set(PACKAGES),
+}
+DATASETS_THIRD_PARTY = {"numpy", "h5py", "hdf5plugin"}
+
+
+def test_import_datasets_is_this_project_not_hugging_face(tmp_path):
+    # From an unrelated directory, so the repository root is not on sys.path by accident.
+    code = "import datasets, sys; print(datasets.__file__); print(getattr(datasets, 'IS_CORRIDOR_DATASETS', False))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, check=True).stdout
+    path, marker = out.split()
+    assert Path(path).resolve() == (REPO / "datasets" / "__init__.py").resolve()
+    assert marker == "True"
+
+
+def _imports(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text())
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(a.name.split(".")[0] for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_import_direction(package):
+    for path in (REPO / package).rglob("*.py"):
+        project_imports = _imports(path) & set(PACKAGES)
+        bad = project_imports - ALLOWED[package]
+        assert not bad, f"{path.relative_to(REPO)} imports {sorted(bad)}; {package} may import only {sorted(ALLOWED[package])}"
+
+
+def test_datasets_needs_only_numpy_and_h5py():
+    stdlib = set(sys.stdlib_module_names)
+    for path in (REPO / "datasets").rglob("*.py"):
+        third_party = _imports(path) - stdlib - {"datasets", "__future__"}
+        assert third_party <= DATASETS_THIRD_PARTY, f"{path.relative_to(REPO)} imports {sorted(third_party - DATASETS_THIRD_PARTY)}"
+
+
+@pytest.mark.parametrize(
+    "command",
+    [[], ["dataset"], ["dataset", "info"], ["dataset", "verify"], ["dataset", "export"], ["rollout"], ["appo"], ["appo", "train"]],
+)
+def test_every_subcommand_has_help(command):
+    proc = run_cli(*command, "--help")
+    assert "Usage: corridor" in proc.stdout
