@@ -16,22 +16,17 @@ import numpy as np
 
 from datasets import ContextWindowSampler, DatasetWriter, TrajectoryDataset
 from datasets.schema import STEP_NBYTES
-from workers.env import DeadlyCorridorEnv
-from workers.rollout import RandomPolicy, episode_seed, play_episode
+from workers.episodes import RandomBatchedPolicy, record_episodes
 
 
 def collect(steps: int):
-    env, policy = DeadlyCorridorEnv(), RandomPolicy(0)
-    episodes, n, k = [], 0, 0
+    """Real episodes (random policy) totalling at least ``steps``, and the raw env steps/s."""
     t = time.perf_counter()
-    while n < steps:
-        ep = play_episode(env, policy, episode_seed(0, 0, k))
-        episodes.append(ep)
-        n += len(ep)
-        k += 1
+    episodes = record_episodes(max(1, steps // 60), RandomBatchedPolicy(0), seed=0)
+    while sum(len(e) for e in episodes) < steps:
+        episodes += record_episodes(10, RandomBatchedPolicy(len(episodes)), seed=len(episodes))
     dt = time.perf_counter() - t
-    env.close()
-    return episodes, n / dt
+    return episodes, sum(len(e) for e in episodes) / dt
 
 
 def write(directory: Path, episodes, codec: str) -> tuple[float, Path]:
@@ -65,18 +60,14 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         # stepping + writing, end to end, zstd
-        env, policy = DeadlyCorridorEnv(), RandomPolicy(1)
         w = DatasetWriter.create(tmp / "e2e", env={"id": "bench"}, policy={"id": "random"}, seeds={})
-        s, m, k = w.shard_writer(0), 0, 0
+        s = w.shard_writer(0)
         t = time.perf_counter()
-        while m < args.steps:
-            ep = play_episode(env, policy, episode_seed(1, 0, k))
+        for ep in record_episodes(len(episodes), RandomBatchedPolicy(1), seed=1):
             s.add_episode(ep)
-            m += len(ep)
-            k += 1
+        m = s.steps
         w.commit(s.close())
         e2e_sps = m / (time.perf_counter() - t)
-        env.close()
         print(f"env steps/s (random actions)        {raw_sps:9.0f}")
         print(f"env + zstd shard write steps/s      {e2e_sps:9.0f}   ratio {e2e_sps / raw_sps:.2f}")
         print()

@@ -49,6 +49,17 @@ def sha256_of(path: Path, block: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+def remove_temporaries(directory: Path, slots: range) -> list[Path]:
+    """Delete the temporary files of writers of these slots (a writer known to be dead)."""
+    removed = []
+    for slot in slots:
+        tmp = Path(directory) / f".{shard_file_name(slot)}{TMP_SUFFIX}"
+        if tmp.exists():
+            tmp.unlink()
+            removed.append(tmp)
+    return removed
+
+
 @dataclasses.dataclass(frozen=True)
 class ShardInfo:
     """What a closed shard reports to the coordinator."""

@@ -119,33 +119,48 @@ def dataset_export(
 def rollout(
     out: Annotated[Path, typer.Option(help="dataset directory to create")],
     steps: Annotated[int, typer.Option(help="stop once this many steps of whole episodes are committed")],
-    policy: Annotated[str, typer.Option(help="policy: 'random'")] = "random",
+    policy: Annotated[str, typer.Option(help="'random' or an exported policy name (see `corridor policies`)")] = "random",
+    workers: Annotated[int, typer.Option(help="Ray rollout actors (0: one worker in this process, no Ray)")] = 2,
+    envs_per_worker: Annotated[int, typer.Option(help="environments per worker, batched inference")] = 4,
     seed: Annotated[int, typer.Option(help="job seed (fixes every episode)")] = 0,
+    greedy: Annotated[bool, typer.Option(help="argmax sub-actions instead of sampling")] = False,
+    temperature: Annotated[float, typer.Option(help="sampling temperature (logits / T)")] = 1.0,
+    epsilon: Annotated[float, typer.Option(help="probability of replacing each sub-action by a random one")] = 0.0,
     codec: Annotated[Codec, typer.Option(help="observation compression")] = Codec.zstd,
     shard_steps: Annotated[int, typer.Option(help="steps per shard file")] = 20_000,
+    address: Annotated[Optional[str], typer.Option(help="join this Ray cluster instead of starting a local one")] = None,
+    registry: Annotated[Optional[Path], typer.Option(help="policy registry directory")] = None,
 ) -> None:
-    """Play whole episodes and write them into a sharded dataset."""
+    """Play whole episodes with a policy on Ray actors and write them into a sharded dataset."""
     from tqdm import tqdm
 
     from datasets import DatasetError
+    from workers.appo_policy import ActionMixing
+    from workers.policies import PolicyRegistry
     from workers.rollout import RolloutConfig, run
 
     try:
-        config = RolloutConfig(out=out, steps=steps, policy=policy, seed=seed, codec=codec.value, shard_steps=shard_steps)
-    except ValueError as exc:
-        _fail(str(exc), 2)
+        config = RolloutConfig(
+            out=out, steps=steps, policy=policy, workers=workers, envs_per_worker=envs_per_worker, seed=seed,
+            codec=codec.value, shard_steps=shard_steps, address=address,
+            mixing=ActionMixing(greedy=greedy, temperature=temperature, epsilon=epsilon),
+        )
+        reg = PolicyRegistry(registry)
+        if policy != "random":
+            reg.card(policy)  # unknown or malformed names fail here, before any work starts
+    except (ValueError, KeyError) as exc:
+        _fail(str(exc).strip('"'), 2)
     bar = tqdm(total=steps, unit="step", dynamic_ncols=True)
-    start = time.perf_counter()
 
-    def on_episode(progress) -> None:
-        bar.update(min(progress.steps, steps) - bar.n)
-        bar.set_postfix(episodes=progress.episodes, mean_return=f"{progress.mean_return:.2f}",
-                        sps=f"{progress.steps / (time.perf_counter() - start):.0f}")
+    def on_progress(progress) -> None:
+        bar.update(min(progress.steps_written, steps) - bar.n)
+        bar.set_postfix(episodes=progress.episodes, committed=progress.steps, mean_return=f"{progress.mean_return:.2f}",
+                        sps=f"{progress.steps_per_second:.0f}")
 
     stop = threading.Event()
     previous = signal.signal(signal.SIGINT, lambda *_: stop.set())  # first Ctrl-C: stop cleanly
     try:
-        result = run(config, on_episode, stop)
+        result = run(config, on_progress, stop, registry=reg)
     except DatasetError as exc:
         _fail(str(exc))
     finally:
@@ -153,7 +168,8 @@ def rollout(
         bar.close()
     if result.cancelled:
         _fail(f"interrupted: {result.episodes} whole episodes ({result.steps} steps) are committed in {out}", 130)
-    typer.echo(f"wrote {result.episodes} episodes, {result.steps} steps to {out} (mean return {result.mean_return:.3f})")
+    typer.echo(f"wrote {result.episodes} episodes, {result.steps} steps in {result.shards} shards to {out} "
+               f"(mean return {result.mean_return:.3f}, {result.restarts} worker restarts)")
 
 
 @appo_app.command("train")
@@ -177,6 +193,40 @@ def appo_train(
     except (ValueError, FileExistsError, FileNotFoundError) as exc:
         _fail(str(exc), 2)
     raise typer.Exit(status)
+
+
+@appo_app.command("export")
+def appo_export(
+    checkpoint: Annotated[Path, typer.Argument(help="Sample Factory checkpoint (.pth) inside an experiment's checkpoint_p0/")],
+    name: Annotated[str, typer.Option(help="registry name (lower-case letters, digits, '_' and '-')")],
+    episodes: Annotated[int, typer.Option(help="evaluation episodes for the card (>= 50 for a published card)")] = 50,
+    seed: Annotated[int, typer.Option(help="evaluation seed")] = 0,
+    envs: Annotated[int, typer.Option(help="environments stepped together during evaluation")] = 8,
+    registry: Annotated[Optional[Path], typer.Option(help="policy registry directory")] = None,
+) -> None:
+    """Export a checkpoint as a policy (weights + config + card, no optimizer state) and evaluate it."""
+    from workers.policies import PolicyRegistry, export_checkpoint
+
+    command = "corridor " + " ".join(sys.argv[1:])
+    try:
+        card = export_checkpoint(checkpoint, name, registry=PolicyRegistry(registry), command=command,
+                                 episodes=episodes, seed=seed, num_envs=envs)
+    except (ValueError, FileExistsError, FileNotFoundError) as exc:
+        _fail(str(exc), 2)
+    ev = card["evaluation"]
+    typer.echo(f"exported {name}: {card['frames_trained']:,} frames, return {ev['return_mean']:.2f} ± {ev['return_std']:.2f} "
+               f"over {ev['episodes']} episodes, vest {ev['vest_rate']:.0%}, sha256 {card['sha256'][:16]}…")
+
+
+@app.command("policies")
+def policies(registry: Annotated[Optional[Path], typer.Option(help="policy registry directory")] = None) -> None:
+    """List exported policies with their evaluation."""
+    from workers.policies import PolicyRegistry
+
+    for card in PolicyRegistry(registry).cards():
+        ev = card["evaluation"]
+        typer.echo(f"{card['name']:24s} {card['frames_trained']:>12,} frames   return {ev['return_mean']:6.2f} ± {ev['return_std']:5.2f} "
+                   f"({ev['episodes']} episodes)")
 
 
 def main() -> None:

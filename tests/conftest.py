@@ -28,8 +28,51 @@ def random_dataset(tmp_path_factory) -> Path:
     from workers.rollout import RolloutConfig, run
 
     out = tmp_path_factory.mktemp("data") / "random"
-    run(RolloutConfig(out=out, steps=900, seed=7, shard_steps=300))
+    run(RolloutConfig(out=out, steps=900, seed=7, shard_steps=300, workers=0, envs_per_worker=2))
     return out
+
+
+def sample_factory_actor_critic():
+    """Sample Factory's own actor-critic for doom_deadly_corridor, randomly initialised, with
+    non-trivial observation statistics (as after training)."""
+    import gymnasium as gym
+    import torch
+    from sample_factory.model.actor_critic import create_actor_critic
+    from sf_examples.vizdoom.train_vizdoom import parse_vizdoom_cfg, register_vizdoom_components
+
+    register_vizdoom_components()
+    cfg = parse_vizdoom_cfg(argv=["--env=doom_deadly_corridor", "--experiment=corridor_test", "--device=cpu"])
+    obs_space = gym.spaces.Dict({"obs": gym.spaces.Box(0, 255, (3, 72, 128), np.uint8)})
+    action_space = gym.spaces.Tuple([gym.spaces.Discrete(n) for n in (3, 3, 3, 2)])
+    torch.manual_seed(0)
+    model = create_actor_critic(cfg, obs_space, action_space)
+    rms = model.obs_normalizer.running_mean_std.running_mean_std["obs"]
+    g = torch.Generator().manual_seed(0)
+    rms.running_mean.copy_(torch.rand(rms.running_mean.shape, generator=g, dtype=torch.float64) * 0.5)
+    rms.running_var.copy_(torch.rand(rms.running_var.shape, generator=g, dtype=torch.float64) * 0.1 + 0.01)
+    model.eval()
+    return cfg, model
+
+
+@pytest.fixture(scope="session")
+def policy_registry(tmp_path_factory) -> Path:
+    """A registry holding 'tiny-expert', exported by the real `corridor appo export` from a
+    Sample Factory checkpoint laid out as Sample Factory writes it (random weights)."""
+    import json
+
+    import torch
+
+    cfg, model = sample_factory_actor_critic()
+    root = tmp_path_factory.mktemp("appo")
+    exp = root / "train_dir" / "corridor_test"
+    (exp / "checkpoint_p0").mkdir(parents=True)
+    (exp / "config.json").write_text(json.dumps(vars(cfg), default=str))
+    ckpt = exp / "checkpoint_p0" / "checkpoint_000000007_1234.pth"
+    torch.save({"train_step": 7, "env_steps": 1234, "best_performance": 0.0, "model": model.state_dict(),
+                "optimizer": {}, "curr_lr": 1e-4}, ckpt)
+    registry = root / "registry"
+    run_cli("appo", "export", ckpt, "--name", "tiny-expert", "--episodes", 3, "--envs", 3, "--registry", registry)
+    return registry
 
 
 @pytest.fixture()

@@ -12,8 +12,7 @@ import pytest
 from conftest import run_cli, synthetic_episode, write_synthetic
 from datasets import DatasetError, DatasetWriter, ManifestError, ShardError, TrajectoryDataset, verify_dataset
 from datasets.writer import sha256_of
-from workers.env import DeadlyCorridorEnv
-from workers.rollout import RandomPolicy, play_episode
+from workers.episodes import RandomBatchedPolicy, record_episodes
 
 
 def _hashes(directory):
@@ -22,9 +21,7 @@ def _hashes(directory):
 
 @pytest.mark.parametrize("codec", ["zstd", "lz4", "gzip", "none"])
 def test_real_episodes_round_trip_with_every_codec(tmp_path, codec):
-    env = DeadlyCorridorEnv()
-    episodes = [play_episode(env, RandomPolicy(s), seed=100 + s) for s in range(2)]
-    env.close()
+    episodes = record_episodes(2, RandomBatchedPolicy(0), seed=100, num_envs=2)
     writer = DatasetWriter.create(tmp_path / codec, env={"id": "x"}, policy={"id": "random"}, seeds={}, codec=codec)
     w = writer.shard_writer(0)
     ids = [w.add_episode(ep) for ep in episodes]

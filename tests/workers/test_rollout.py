@@ -1,4 +1,4 @@
-"""The random-policy rollout, run as users run it: the real CLI in a subprocess."""
+"""The rollout CLI, run as users run it (in-process worker: `--workers 0`)."""
 
 from __future__ import annotations
 
@@ -14,14 +14,14 @@ from datasets import TrajectoryDataset, verify_dataset
 
 def test_rollout_writes_whole_episodes_and_is_reproducible(tmp_path):
     for name in ("a", "b"):
-        proc = run_cli("rollout", "--policy", "random", "--steps", 400, "--seed", 3, "--shard-steps", 150, "--out", tmp_path / name)
+        proc = run_cli("rollout", "--workers", 0, "--steps", 400, "--seed", 3, "--shard-steps", 150, "--out", tmp_path / name)
         assert "wrote" in proc.stdout
     c = tmp_path / "c"
-    run_cli("rollout", "--steps", 400, "--seed", 4, "--out", c)
+    run_cli("rollout", "--workers", 0, "--steps", 400, "--seed", 4, "--out", c)
     with TrajectoryDataset.open(tmp_path / "a") as a, TrajectoryDataset.open(tmp_path / "b") as b, TrajectoryDataset.open(c) as other:
         assert a.num_steps >= 400 and len(a.shards) >= 2
-        # whole episodes only: every one ends terminated or truncated
-        assert (a.read("terminated", 0, a.num_steps) | a.read("truncated", 0, a.num_steps))[a.episode_ends - 1].all()
+        done = a.read("terminated", 0, a.num_steps) | a.read("truncated", 0, a.num_steps)
+        assert done[a.episode_ends - 1].all() and done.sum() == a.num_episodes  # whole episodes only
         assert np.array_equal(a.episode_seeds, b.episode_seeds)
         assert np.array_equal(a.read("action", 0, a.num_steps), b.read("action", 0, b.num_steps))
         assert np.array_equal(a.read("obs", 0, 200), b.read("obs", 0, 200))
@@ -32,7 +32,7 @@ def test_rollout_writes_whole_episodes_and_is_reproducible(tmp_path):
 
 def test_ctrl_c_keeps_every_committed_episode(tmp_path):
     out = tmp_path / "cancelled"
-    proc = subprocess.Popen([*CORRIDOR, "rollout", "--steps", "10000000", "--shard-steps", "300", "--out", str(out)],
+    proc = subprocess.Popen([*CORRIDOR, "rollout", "--workers", "0", "--steps", "10000000", "--shard-steps", "300", "--out", str(out)],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
     while time.time() < deadline and len(list(out.glob("shard-*.h5"))) < 2:
@@ -49,13 +49,17 @@ def test_ctrl_c_keeps_every_committed_episode(tmp_path):
 
 
 def test_bad_rollout_arguments(tmp_path):
-    proc = run_cli("rollout", "--policy", "expert9", "--steps", 10, "--out", tmp_path / "x", check=False)
-    assert proc.returncode == 2 and "unknown policy 'expert9'; choose one of random" in proc.stderr
+    proc = run_cli("rollout", "--policy", "expert9", "--steps", 10, "--out", tmp_path / "x", "--registry", tmp_path / "reg", check=False)
+    assert proc.returncode == 2 and "unknown policy 'expert9'" in proc.stderr and "'random'" in proc.stderr
+    proc = run_cli("rollout", "--policy", "../../etc", "--steps", 10, "--out", tmp_path / "x", check=False)
+    assert proc.returncode == 2 and "invalid policy name" in proc.stderr
     proc = run_cli("rollout", "--steps", 0, "--out", tmp_path / "y", check=False)
     assert proc.returncode == 2 and "steps must be positive" in proc.stderr
+    proc = run_cli("rollout", "--steps", 10, "--epsilon", 2, "--out", tmp_path / "y", check=False)
+    assert proc.returncode == 2 and "epsilon must be in [0, 1]" in proc.stderr
     proc = run_cli("rollout", "--steps", 10, "--codec", "brotli", "--out", tmp_path / "z", check=False)
     assert proc.returncode == 2 and "brotli" in proc.stderr
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
-    run_cli("rollout", "--steps", 30, "--out", tmp_path / "once")
-    proc = run_cli("rollout", "--steps", 30, "--out", tmp_path / "once", check=False)
+    run_cli("rollout", "--workers", 0, "--steps", 30, "--out", tmp_path / "once")
+    proc = run_cli("rollout", "--workers", 0, "--steps", 30, "--out", tmp_path / "once", check=False)
     assert proc.returncode == 1 and "a dataset already exists" in proc.stderr

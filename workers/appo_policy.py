@@ -1,0 +1,174 @@
+"""The APPO expert as a plain torch module, outside Sample Factory's training loop.
+
+:class:`AppoPolicyNet` re-implements Sample Factory 2.1.1's ``ActorCriticSharedWeights`` for
+``doom_deadly_corridor`` (its default Doom model): per-pixel running mean/var observation
+normaliser (after /255, clipped to +-5), conv 8x8/4 -> 4x4/2 -> 3x3/2 (32, 64, 128 channels,
+ELU), Linear 2304 -> 512 (ELU), one GRU layer of 512, a value head and 11 action logits split
+3/3/3/2. :func:`convert_sample_factory_state` maps a Sample Factory checkpoint onto it;
+:class:`BatchedAppoPolicy` keeps one GRU state per environment and samples (or takes argmax of)
+each sub-action for many environments at once.
+
+Exported files hold only tensors and plain values, so they load with ``weights_only=True``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+ACTION_NVEC = (3, 3, 3, 2)
+OBS_SHAPE = (3, 72, 128)
+NORM_EPS = 1e-5  # Sample Factory's _NORM_EPS
+NORM_CLIP = 5.0  # Sample Factory's _DEFAULT_CLIP
+
+# The Sample Factory settings this re-implementation reproduces; anything else is refused.
+SUPPORTED_SF_CONFIG = {
+    "encoder_conv_architecture": "convnet_simple",
+    "encoder_conv_mlp_layers": [512],
+    "nonlinearity": "elu",
+    "rnn_type": "gru",
+    "rnn_num_layers": 1,
+    "decoder_mlp_layers": [],
+    "normalize_input": True,
+    "obs_subtract_mean": 0.0,
+    "obs_scale": 255.0,
+    "actor_critic_share_weights": True,
+    "use_rnn": True,
+}
+
+_SF_TO_CORRIDOR = {
+    "obs_normalizer.running_mean_std.running_mean_std.obs.running_mean": "obs_mean",
+    "obs_normalizer.running_mean_std.running_mean_std.obs.running_var": "obs_var",
+    "encoder.basic_encoder.enc.conv_head.0.weight": "conv.0.weight",
+    "encoder.basic_encoder.enc.conv_head.0.bias": "conv.0.bias",
+    "encoder.basic_encoder.enc.conv_head.2.weight": "conv.2.weight",
+    "encoder.basic_encoder.enc.conv_head.2.bias": "conv.2.bias",
+    "encoder.basic_encoder.enc.conv_head.4.weight": "conv.4.weight",
+    "encoder.basic_encoder.enc.conv_head.4.bias": "conv.4.bias",
+    "encoder.basic_encoder.enc.mlp_layers.0.weight": "fc.weight",
+    "encoder.basic_encoder.enc.mlp_layers.0.bias": "fc.bias",
+    "core.core.weight_ih_l0": "gru.weight_ih",
+    "core.core.weight_hh_l0": "gru.weight_hh",
+    "core.core.bias_ih_l0": "gru.bias_ih",
+    "core.core.bias_hh_l0": "gru.bias_hh",
+    "critic_linear.weight": "value.weight",
+    "critic_linear.bias": "value.bias",
+    "action_parameterization.distribution_linear.weight": "logits.weight",
+    "action_parameterization.distribution_linear.bias": "logits.bias",
+}
+
+
+class AppoPolicyNet(nn.Module):
+    def __init__(self, rnn_size: int = 512):
+        super().__init__()
+        self.rnn_size = rnn_size
+        # Sample Factory keeps these in float64 but casts them to float32 before use: same result.
+        self.register_buffer("obs_mean", torch.zeros(OBS_SHAPE))
+        self.register_buffer("obs_var", torch.ones(OBS_SHAPE))
+        self.conv = nn.Sequential(
+            nn.Conv2d(3, 32, 8, stride=4), nn.ELU(),
+            nn.Conv2d(32, 64, 4, stride=2), nn.ELU(),
+            nn.Conv2d(64, 128, 3, stride=2), nn.ELU(),
+        )
+        self.fc = nn.Linear(128 * 3 * 6, 512)
+        self.gru = nn.GRUCell(512, rnn_size)
+        self.value = nn.Linear(rnn_size, 1)
+        self.logits = nn.Linear(rnn_size, sum(ACTION_NVEC))
+
+    def normalize(self, obs: torch.Tensor) -> torch.Tensor:
+        x = obs.float() * (1.0 / 255.0)  # (B, 3, 72, 128)
+        sigma = torch.sqrt(self.obs_var + NORM_EPS)
+        return ((x - self.obs_mean) * (1.0 / sigma)).clamp(-NORM_CLIP, NORM_CLIP)
+
+    def forward(self, obs: torch.Tensor, hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """obs (B, 3, 72, 128) uint8, hidden (B, H) -> logits (B, 11), value (B,), new hidden (B, H)."""
+        x = self.conv(self.normalize(obs))  # (B, 128, 3, 6)
+        x = nn.functional.elu(self.fc(x.flatten(1)))  # (B, 512)
+        h = self.gru(x, hidden)  # (B, H)
+        return self.logits(h), self.value(h).squeeze(-1), h
+
+
+def check_sample_factory_config(sf_config: dict) -> None:
+    for key, expected in SUPPORTED_SF_CONFIG.items():
+        if sf_config.get(key) != expected:
+            raise ValueError(
+                f"unsupported Sample Factory setting {key}={sf_config.get(key)!r}: the exported policy "
+                f"re-implements {key}={expected!r} only"
+            )
+
+
+def convert_sample_factory_state(model_state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Sample Factory actor-critic state dict -> :class:`AppoPolicyNet` state dict (returns normaliser dropped)."""
+    missing = sorted(set(_SF_TO_CORRIDOR) - set(model_state))
+    if missing:
+        raise ValueError(f"not a Sample Factory doom actor-critic checkpoint: missing {missing[:3]}")
+    return {ours: model_state[theirs].detach().float().clone() for theirs, ours in _SF_TO_CORRIDOR.items()}
+
+
+def load_policy_net(source: Path | bytes) -> tuple[AppoPolicyNet, dict]:
+    """An exported ``policy.pt`` (a path or its bytes) -> (net in eval mode, its metadata)."""
+    blob = torch.load(io.BytesIO(source) if isinstance(source, bytes) else source, map_location="cpu", weights_only=True)
+    net = AppoPolicyNet(rnn_size=int(blob["meta"]["rnn_size"]))
+    net.load_state_dict(blob["state_dict"])
+    net.eval()
+    return net, blob["meta"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ActionMixing:
+    """Sub-optimal mixing knobs for varied offline data; recorded in dataset manifests."""
+
+    greedy: bool = False
+    """argmax of each sub-action instead of sampling"""
+    temperature: float = 1.0
+    """logits are divided by this before sampling"""
+    epsilon: float = 0.0
+    """probability that each sub-action is replaced by a uniform random one"""
+
+    def __post_init__(self) -> None:
+        if self.temperature <= 0:
+            raise ValueError(f"temperature must be > 0, got {self.temperature}")
+        if not 0.0 <= self.epsilon <= 1.0:
+            raise ValueError(f"epsilon must be in [0, 1], got {self.epsilon}")
+
+
+class BatchedAppoPolicy:
+    """One network, one GRU state per environment; acts for all environments in one forward pass."""
+
+    def __init__(
+        self, net: AppoPolicyNet, num_envs: int, mixing: ActionMixing = ActionMixing(), seed: int = 0, policy_id: str = "appo"
+    ):
+        self.policy_id = policy_id
+        self.net = net
+        self.mixing = mixing
+        self.hidden = torch.zeros(num_envs, net.rnn_size)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, env_index: int) -> None:
+        self.hidden[env_index].zero_()
+
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray, env_indices: np.ndarray | None = None) -> np.ndarray:
+        """obs (B, 3, 72, 128) uint8 for the given envs (all by default) -> actions (B, 4) int64."""
+        idx = np.arange(len(self.hidden)) if env_indices is None else np.asarray(env_indices)
+        logits, _, h = self.net(torch.from_numpy(np.ascontiguousarray(obs)), self.hidden[idx])
+        self.hidden[idx] = h
+        parts = torch.split(logits, ACTION_NVEC, dim=1)
+        if self.mixing.greedy:
+            actions = torch.stack([p.argmax(dim=1) for p in parts], dim=1)
+        else:
+            actions = torch.stack(
+                [torch.multinomial(torch.softmax(p / self.mixing.temperature, dim=1), 1, generator=self.generator)[:, 0] for p in parts],
+                dim=1,
+            )
+        actions = actions.numpy()
+        if self.mixing.epsilon > 0:
+            replace = self.rng.random(actions.shape) < self.mixing.epsilon
+            actions = np.where(replace, self.rng.integers(0, ACTION_NVEC, size=actions.shape), actions)
+        return actions

@@ -1,0 +1,188 @@
+"""The registry of exported APPO policies, and exporting a Sample Factory checkpoint into it.
+
+An exported policy is a directory ``<registry>/<name>/`` with ``policy.pt`` (weights and the
+few settings the network needs, no optimizer state), ``card.json`` and ``card.md`` (frames
+trained, evaluation return mean +- std over the listed seeds, the command that produced it, the
+SHA-256 of ``policy.pt``). Names are validated and never used as raw paths.
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import json
+import os
+import re
+import shutil
+import tempfile
+from pathlib import Path
+
+import torch
+
+from workers.appo_policy import (
+    ActionMixing,
+    AppoPolicyNet,
+    BatchedAppoPolicy,
+    check_sample_factory_config,
+    convert_sample_factory_state,
+    load_policy_net,
+)
+from workers.env import ENV_ID, versions
+
+POLICY_NAME_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
+REPO_REGISTRY = Path(__file__).resolve().parents[1] / "models" / "policies"
+
+
+def default_registry() -> Path:
+    return Path(os.environ.get("CORRIDOR_POLICY_REGISTRY", REPO_REGISTRY))
+
+
+def check_policy_name(name: str) -> str:
+    if not POLICY_NAME_RE.match(name):
+        raise ValueError(f"invalid policy name {name!r}: use 1-64 lower-case letters, digits, '_' or '-', starting with a letter or digit")
+    return name
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class PolicyRegistry:
+    def __init__(self, root: Path | None = None):
+        self.root = Path(root) if root is not None else default_registry()
+
+    def names(self) -> list[str]:
+        if not self.root.is_dir():
+            return []
+        return sorted(p.name for p in self.root.iterdir() if (p / "card.json").is_file() and POLICY_NAME_RE.match(p.name))
+
+    def card(self, name: str) -> dict:
+        """The card of an exported policy; KeyError naming the known policies if there is none."""
+        return json.loads((self._dir(name) / "card.json").read_text())
+
+    def cards(self) -> list[dict]:
+        return [self.card(n) for n in self.names()]
+
+    def _dir(self, name: str) -> Path:
+        check_policy_name(name)
+        path = self.root / name
+        if not (path / "card.json").is_file():
+            known = ", ".join(self.names()) or "none"
+            raise KeyError(f"unknown policy {name!r}; exported policies in {self.root}: {known} (or 'random')")
+        return path
+
+    def load_net(self, name: str) -> tuple[AppoPolicyNet, dict]:
+        path = self._dir(name) / "policy.pt"
+        card = self.card(name)
+        digest = sha256_file(path)
+        if digest != card["sha256"]:
+            raise ValueError(f"{path}: SHA-256 {digest[:16]}… differs from its card's {card['sha256'][:16]}…")
+        net, _ = load_policy_net(path)
+        return net, card
+
+    def policy_bytes(self, name: str) -> bytes:
+        """The raw policy file (sent to rollout actors, which may run on other machines)."""
+        self.load_net(name)  # validates name and checksum
+        return (self._dir(name) / "policy.pt").read_bytes()
+
+
+def load_sample_factory_checkpoint(checkpoint: Path) -> tuple[dict, dict]:
+    """(checkpoint dict, the experiment's config.json) for a Sample Factory .pth file."""
+    checkpoint = Path(checkpoint)
+    if not checkpoint.is_file():
+        raise FileNotFoundError(f"no checkpoint at {checkpoint}")
+    config_path = checkpoint.parent.parent / "config.json"
+    if not config_path.is_file():
+        raise FileNotFoundError(f"{config_path}: the experiment's config.json (expected two levels above the checkpoint)")
+    sf_config = json.loads(config_path.read_text())
+    check_sample_factory_config(sf_config)
+    # Our own Sample Factory checkpoints hold numpy scalars, which weights-only loading rejects.
+    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    return ckpt, sf_config
+
+
+def export_checkpoint(
+    checkpoint: Path,
+    name: str,
+    *,
+    registry: PolicyRegistry,
+    command: str,
+    episodes: int = 50,
+    seed: int = 0,
+    num_envs: int = 8,
+) -> dict:
+    """Write ``registry/name`` from a Sample Factory checkpoint, evaluating it for the card."""
+    from workers.evaluation import evaluate  # evaluation plays the real environment
+
+    check_policy_name(name)
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    final = registry.root / name
+    if final.exists():
+        raise FileExistsError(f"{final} already exists; export under another --name")
+    ckpt, sf_config = load_sample_factory_checkpoint(checkpoint)
+    net = AppoPolicyNet(rnn_size=int(sf_config["rnn_size"]))
+    net.load_state_dict(convert_sample_factory_state(ckpt["model"]))
+    net.eval()
+    meta = {
+        "rnn_size": int(sf_config["rnn_size"]),
+        "env_steps": int(ckpt["env_steps"]),
+        "train_step": int(ckpt["train_step"]),
+        "source_checkpoint": checkpoint.name,
+    }
+    registry.root.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=registry.root))
+    try:
+        torch.save({"state_dict": net.state_dict(), "meta": meta}, staging / "policy.pt")
+        result = evaluate(BatchedAppoPolicy(net, num_envs, ActionMixing(), seed=seed, policy_id=name), episodes, seed=seed, num_envs=num_envs)
+        card = {
+            "name": name,
+            "kind": "appo",
+            "env_id": ENV_ID,
+            "frames_trained": meta["env_steps"],
+            "agent_steps_trained": meta["env_steps"] // int(sf_config.get("env_frameskip", 4)),
+            "train_step": meta["train_step"],
+            "source_checkpoint": checkpoint.name,
+            "evaluation": {**result.to_json(), "actions": "sampled (temperature 1), as Sample Factory plays"},
+            "command": command,
+            "sha256": sha256_file(staging / "policy.pt"),
+            "bytes": (staging / "policy.pt").stat().st_size,
+            "versions": versions(),
+            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        }
+        (staging / "card.json").write_text(json.dumps(card, indent=2))
+        (staging / "card.md").write_text(render_card(card))
+        staging.chmod(0o755)
+        os.replace(staging, final)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return card
+
+
+def render_card(card: dict) -> str:
+    ev = card["evaluation"]
+    return f"""# {card['name']}
+
+APPO policy for `{card['env_id']}` (Sample Factory 2.1.1, exported without optimizer state).
+
+| | |
+|---|---|
+| frames trained | {card['frames_trained']:,} ({card['agent_steps_trained']:,} agent steps) |
+| evaluation | return {ev['return_mean']:.2f} ± {ev['return_std']:.2f} over {ev['episodes']} episodes (SF units, rewards ×0.01), {ev['actions']} |
+| vest reached | {ev['vest_rate']:.0%} of episodes |
+| mean episode length | {ev['length_mean']:.0f} steps |
+| evaluation seed | {ev['seed']} (per-episode engine seeds in card.json) |
+| source checkpoint | `{card['source_checkpoint']}` |
+| policy.pt SHA-256 | `{card['sha256']}` |
+
+Produced by:
+
+```
+{card['command']}
+```
+"""
