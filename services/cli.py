@@ -180,6 +180,8 @@ def appo_train(
     workers: Annotated[int, typer.Option(help="rollout worker processes")] = 2,
     envs_per_worker: Annotated[int, typer.Option(help="environments per worker (even)")] = 8,
     batch_size: Annotated[int, typer.Option(help="learner batch size")] = 1024,
+    rollout: Annotated[int, typer.Option(help="rollout length")] = 32,
+    save_every_sec: Annotated[int, typer.Option(help="periodic checkpoint interval")] = 120,
     device: Annotated[str, typer.Option(help="auto, cpu or gpu")] = "auto",
     seed: Annotated[Optional[int], typer.Option(help="Sample Factory seed")] = None,
 ) -> None:
@@ -188,11 +190,29 @@ def appo_train(
 
     try:
         config = AppoTrainConfig(frames=frames, out=out, resume=resume, workers=workers,
-                                 envs_per_worker=envs_per_worker, batch_size=batch_size, device=device, seed=seed)
+                                 envs_per_worker=envs_per_worker, batch_size=batch_size, rollout=rollout,
+                                 save_every_sec=save_every_sec, device=device, seed=seed)
         status = train(config)
     except (ValueError, FileExistsError, FileNotFoundError) as exc:
         _fail(str(exc), 2)
     raise typer.Exit(status)
+
+
+@appo_app.command("stop")
+def appo_stop(
+    out: Annotated[Path, typer.Option(help="the --out of the running training")],
+    timeout: Annotated[float, typer.Option(help="seconds to wait for the final checkpoint")] = 120.0,
+) -> None:
+    """Stop a running training: final checkpoint, then no process left behind."""
+    from workers.appo import stop
+
+    try:
+        clean = stop(out, timeout=timeout)
+    except FileNotFoundError as exc:
+        _fail(str(exc), 2)
+    typer.echo("stopped (final checkpoint saved)" if clean else "killed after the timeout (no final checkpoint)")
+    if not clean:
+        raise typer.Exit(1)
 
 
 @appo_app.command("export")
