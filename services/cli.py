@@ -249,6 +249,99 @@ def policies(registry: Annotated[Optional[Path], typer.Option(help="policy regis
                    f"({ev['episodes']} episodes)")
 
 
+@app.command("train")
+def train_dt(
+    data: Annotated[Path, typer.Option(help="training dataset directory")],
+    out: Annotated[Path, typer.Option(help="run directory (checkpoint, TensorBoard, metrics)")],
+    variant: Annotated[str, typer.Option(help="baseline, mat or msat")] = "baseline",
+    pe: Annotated[str, typer.Option(help="standard, none or action-fourier")] = "standard",
+    preset: Annotated[str, typer.Option(help="tiny, cpu or thesis")] = "cpu",
+    seed: Annotated[int, typer.Option(help="training seed")] = 0,
+    resume: Annotated[bool, typer.Option(help="continue the run in --out (same config only)")] = False,
+    n_layer: Annotated[Optional[int], typer.Option(help="override: transformer blocks")] = None,
+    n_head: Annotated[Optional[int], typer.Option(help="override: attention heads")] = None,
+    d_model: Annotated[Optional[int], typer.Option(help="override: token width")] = None,
+    context_len: Annotated[Optional[int], typer.Option(help="override: K steps per window")] = None,
+    batch_size: Annotated[Optional[int], typer.Option(help="override: batch size")] = None,
+    learning_rate: Annotated[Optional[float], typer.Option(help="override: peak learning rate")] = None,
+    warmup: Annotated[Optional[int], typer.Option(help="override: warmup length")] = None,
+    warmup_unit: Annotated[Optional[str], typer.Option(help="override: warmup counted in 'steps' or 'tokens'")] = None,
+    epochs: Annotated[Optional[int], typer.Option(help="override: epochs")] = None,
+    max_timesteps: Annotated[Optional[int], typer.Option(help="override: dataset steps used")] = None,
+    sampler_mode: Annotated[Optional[str], typer.Option(help="override: dt-atari or episode")] = None,
+    device: Annotated[Optional[str], typer.Option(help="override: auto, cpu or cuda")] = None,
+    bf16: Annotated[Optional[bool], typer.Option(help="override: bf16 autocast")] = None,
+) -> None:
+    """Train a Decision Transformer (baseline, MAT or M-SAT) on a dataset."""
+    from datasets import DatasetError, TrajectoryDataset
+    from training.config import preset_config
+    from training.train import run
+
+    overrides = dict(n_layer=n_layer, n_head=n_head, d_model=d_model, context_len=context_len, batch_size=batch_size,
+                     learning_rate=learning_rate, warmup=warmup, warmup_unit=warmup_unit, epochs=epochs,
+                     max_timesteps=max_timesteps, sampler_mode=sampler_mode, device=device, bf16=bf16)
+    try:
+        config = preset_config(preset, variant=variant, pe=pe, seed=seed, **overrides)
+        with TrajectoryDataset.open(data) as dataset:
+            metrics = run(config, dataset, out, resume=resume)
+    except (ValueError, FileExistsError, FileNotFoundError) as exc:
+        _fail(str(exc), 2)
+    except DatasetError as exc:
+        _fail(str(exc))
+    typer.echo(f"trained {variant}/{pe}: {metrics['step']} steps, loss {metrics['loss']:.3f}, "
+               f"{metrics['tokens_per_second']:.0f} tokens/s -> {out}")
+
+
+@app.command("eval")
+def eval_cmd(
+    model: Annotated[str, typer.Option(help="a training run directory, 'random', or an exported APPO policy name")],
+    episodes: Annotated[int, typer.Option(help="episodes to play")] = 100,
+    target_rtg: Annotated[str, typer.Option(help="initial return-to-go, or 'auto' (the training data's best return)")] = "auto",
+    seed: Annotated[int, typer.Option(help="evaluation seed")] = 0,
+    envs: Annotated[int, typer.Option(help="environments stepped together")] = 8,
+    greedy: Annotated[bool, typer.Option(help="argmax sub-actions instead of sampling")] = False,
+    out: Annotated[Optional[Path], typer.Option(help="write the JSON result here too")] = None,
+    registry: Annotated[Optional[Path], typer.Option(help="policy registry directory")] = None,
+) -> None:
+    """Play a Decision Transformer, the APPO expert or the random policy in the real environment (JSON result)."""
+    import json as json_
+
+    from workers.appo_policy import ActionMixing, BatchedAppoPolicy
+    from workers.episodes import RandomBatchedPolicy
+    from workers.evaluation import evaluate
+    from workers.policies import PolicyRegistry
+
+    extra: dict = {}
+    try:
+        run_dir = Path(model)
+        if model == "random":
+            policy = RandomBatchedPolicy(seed)
+        elif (run_dir / "model.pt").is_file():
+            from training.policy import DecisionTransformerPolicy
+            from training.train import load_model
+
+            dt, cfg = load_model(run_dir / "model.pt")
+            if target_rtg == "auto":
+                data = json_.loads((run_dir / "data.json").read_text())
+                target = float(data["return"]["max"])
+                extra["target_rtg_source"] = f"max episode return of the training data {data['path']}"
+            else:
+                target = float(target_rtg)
+            extra.update(target_rtg=target, variant=cfg.model.variant, pe=cfg.model.pe)
+            policy = DecisionTransformerPolicy(dt, envs, target, greedy=greedy, seed=seed, policy_id=f"dt-{cfg.model.variant}-{cfg.model.pe}")
+        else:
+            net, card = PolicyRegistry(registry).load_net(model)
+            policy = BatchedAppoPolicy(net, envs, ActionMixing(greedy=greedy), seed=seed, policy_id=model)
+        result = evaluate(policy, episodes, seed=seed, num_envs=envs)
+    except (ValueError, KeyError) as exc:
+        _fail(str(exc).strip('"') + " (a model is a training run directory, 'random' or an exported policy name)", 2)
+    obj = {**result.to_json(), **extra}
+    text = json_.dumps(obj, indent=2)
+    if out is not None:
+        out.write_text(text)
+    typer.echo(text)
+
+
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:

@@ -153,6 +153,9 @@ class BatchedAppoPolicy:
     def reset(self, env_index: int) -> None:
         self.hidden[env_index].zero_()
 
+    def observe(self, env_index: int, reward: float) -> None:
+        pass
+
     @torch.inference_mode()
     def act(self, obs: np.ndarray, env_indices: np.ndarray | None = None) -> np.ndarray:
         """obs (B, 3, 72, 128) uint8 for the given envs (all by default) -> actions (B, 4) int64."""

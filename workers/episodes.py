@@ -24,6 +24,8 @@ class BatchedPolicy(Protocol):
 
     def reset(self, env_index: int) -> None: ...
 
+    def observe(self, env_index: int, reward: float) -> None: ...  # return-conditioned policies track rewards
+
 
 class RandomBatchedPolicy:
     """Uniform over each sub-action (the 'floor' of every report)."""
@@ -37,6 +39,9 @@ class RandomBatchedPolicy:
         return self.rng.integers(0, ACTION_NVEC, size=(len(obs), len(ACTION_NVEC)))
 
     def reset(self, env_index: int) -> None:
+        pass
+
+    def observe(self, env_index: int, reward: float) -> None:
         pass
 
 
@@ -116,6 +121,7 @@ class BatchedEpisodes:
             next_obs, reward, terminated, truncated, info = self.envs[i].step(actions[j])
             if self.record:
                 self._buffers[i].add(self.obs[i].copy(), actions[j], reward, next_obs, terminated, truncated)
+            self.policy.observe(i, reward)
             self._returns[i] += reward
             self._lengths[i] += 1
             if terminated or truncated:

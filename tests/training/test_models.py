@@ -1,0 +1,107 @@
+"""The Decision Transformer variants: shapes, causality, position encodings, refusal of bad names."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from training.config import ModelConfig, preset_config
+from training.models import DecisionTransformer
+
+COMBOS = [("baseline", "standard"), ("baseline", "none"), ("mat", "standard"), ("mat", "none"),
+          ("mat", "action-fourier"), ("msat", "standard"), ("msat", "none")]
+
+
+def _batch(B=3, K=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    rtg = torch.randn(B, K, 1, generator=g)
+    obs = torch.randint(0, 256, (B, K, 3, 72, 128), generator=g, dtype=torch.uint8)
+    actions = torch.stack([torch.randint(0, n, (B, K), generator=g) for n in (3, 3, 3, 2)], -1)
+    timesteps = torch.randint(0, 400, (B, 1), generator=g)
+    return rtg, obs, actions, timesteps
+
+
+def _model(variant, pe, K=6):
+    torch.manual_seed(0)
+    cfg = ModelConfig(variant=variant, pe=pe, n_layer=2, n_head=2, d_model=32, context_len=K,
+                      embd_pdrop=0.0, resid_pdrop=0.0, attn_pdrop=0.0)
+    return DecisionTransformer(cfg).eval()
+
+
+@pytest.mark.parametrize("variant,pe", COMBOS)
+def test_shapes_loss_and_token_counts(variant, pe):
+    model = _model(variant, pe)
+    rtg, obs, actions, t = _batch()
+    logits = model(rtg, obs, actions, t)
+    assert logits.shape == (3, 6, 11)
+    loss = model.loss(logits, actions)
+    loss.backward()
+    assert torch.isfinite(loss) and 3.0 < loss.item() < 5.0  # ~ ln3*3 + ln2 at initialisation
+    assert model.cfg.tokens_per_step == (3 if variant == "baseline" else 6)
+    assert hasattr(model, "pos_emb") == (pe != "none")
+
+
+@pytest.mark.parametrize("variant,pe", COMBOS)
+def test_actions_are_predicted_before_they_are_seen(variant, pe):
+    """Logits at step t depend on states up to t and actions before t, never on action t or later."""
+    model = _model(variant, pe)
+    rtg, obs, actions, t = _batch()
+    base = model(rtg, obs, actions, t)
+    later = actions.clone()
+    later[:, 3:] = (later[:, 3:] + 1) % torch.tensor([3, 3, 3, 2])
+    changed = model(rtg, obs, later, t)
+    assert torch.allclose(base[:, :4], changed[:, :4], atol=1e-7)
+    assert (base[:, 4:] - changed[:, 4:]).abs().max() > 1e-5
+    obs2 = obs.clone()
+    obs2[:, 3] = 255 - obs2[:, 3]
+    assert not torch.allclose(base[:, 3], model(rtg, obs2, actions, t)[:, 3], atol=1e-4)
+    # inference: the last step holds rtg and state only, and gives the same last logits
+    assert torch.allclose(model(rtg, obs, actions, t, inference=True)[:, -1], base[:, -1], atol=1e-5)
+
+
+def test_position_encoding_matters_only_when_on():
+    rtg, obs, actions, t = _batch()
+    for pe, should_change in (("standard", True), ("none", False)):
+        model = _model("mat", pe)
+        a, b = model(rtg, obs, actions, t), model(rtg, obs, actions, t + 50)
+        assert (not torch.allclose(a, b, atol=1e-5)) == should_change, pe
+    fourier = _model("mat", "action-fourier")
+    assert fourier.action_pe.shape == (4, 32) and not torch.allclose(fourier.action_pe[0], fourier.action_pe[1])
+
+
+def test_padding_mask_hides_padded_steps():
+    model = _model("msat", "standard")
+    rtg, obs, actions, t = _batch()
+    mask = torch.ones(3, 6, dtype=torch.bool)
+    mask[:, :2] = False
+    a = model(rtg, obs, actions, t, mask)
+    obs2 = obs.clone()
+    obs2[:, :2] = 0
+    b = model(rtg, obs2, actions, t, mask)
+    assert torch.allclose(a[:, 2:], b[:, 2:], atol=1e-5)
+
+
+def test_weight_decay_only_on_matrices():
+    model = _model("msat", "standard")
+    decay, no_decay = model.param_groups(0.1)
+    assert all(p.dim() >= 2 for p in decay["params"])
+    assert any(p is model.pos_emb for p in no_decay["params"])
+    assert any(p is model.global_pos_emb.weight for p in no_decay["params"])
+    assert len(decay["params"]) + len(no_decay["params"]) == len(list(model.parameters()))
+
+
+def test_unknown_names_are_refused_with_the_choices():
+    with pytest.raises(ValueError, match="unknown variant 'gato'; choose one of baseline, mat, msat"):
+        ModelConfig(variant="gato")
+    with pytest.raises(ValueError, match="unknown position encoding 'rope'; choose one of standard, none, action-fourier"):
+        ModelConfig(pe="rope")
+    with pytest.raises(ValueError, match="needs several action tokens"):
+        ModelConfig(variant="baseline", pe="action-fourier")
+    with pytest.raises(ValueError, match="unknown preset 'huge'"):
+        preset_config("huge")
+    with pytest.raises(ValueError, match="unknown setting 'layers'"):
+        preset_config("tiny", layers=3)
+    thesis = preset_config("thesis", variant="msat")
+    assert (thesis.model.n_layer, thesis.model.n_head, thesis.model.d_model, thesis.model.context_len) == (8, 8, 128, 60)
+    assert (thesis.batch_size, thesis.learning_rate, thesis.warmup, thesis.epochs, thesis.max_timesteps) == (128, 5e-3, 2000, 5, 500_000)
+    assert (thesis.model.embd_pdrop, thesis.model.resid_pdrop, thesis.model.attn_pdrop) == (0.1, 0.1, 0.3)

@@ -1,0 +1,174 @@
+"""The Decision Transformer: a GPT trunk over (return-to-go, state, action token(s)) per step.
+
+minGPT/nanoGPT style: pre-LayerNorm blocks, causal self-attention through
+``scaled_dot_product_attention``, GELU MLP. Per step the tokens are [rtg, state, a_1..a_n] with
+n = 1 (baseline) or 4 (mat, msat); actions are predicted from the output at each step's state
+token, i.e. before that step's action tokens, as 4 categorical heads split 3/3/3/2.
+
+Position encoding (``pe``):
+* ``standard``: as the original DT, a global timestep embedding (of the window's first timestep
+  in dt-atari windows, per step otherwise) added to every token, plus a learned position
+  embedding over the context's token positions;
+* ``none``: no position information at all;
+* ``action-fourier``: ``standard`` plus fixed Fourier (sinusoidal) vectors, one per sub-action
+  index, added to the action tokens.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from training.config import ACTION_NVEC, ModelConfig
+from training.models.baseline import BaselineActionTokenizer
+from training.models.mat import MatActionTokenizer
+from training.models.msat import MsatActionTokenizer
+
+TOKENIZERS = {"baseline": BaselineActionTokenizer, "mat": MatActionTokenizer, "msat": MsatActionTokenizer}
+OBS_SHAPE = (3, 72, 128)
+
+
+class CausalSelfAttention(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.n_head = cfg.n_head
+        self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model)
+        self.proj = nn.Linear(cfg.d_model, cfg.d_model)
+        self.attn_pdrop = cfg.attn_pdrop
+        self.resid_drop = nn.Dropout(cfg.resid_pdrop)
+
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None) -> torch.Tensor:
+        B, T, C = x.shape
+        q, k, v = self.qkv(x).split(C, dim=2)
+        q, k, v = (t.view(B, T, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))  # (B, nh, T, hs)
+        dropout = self.attn_pdrop if self.training else 0.0
+        if attn_mask is None:
+            y = F.scaled_dot_product_attention(q, k, v, dropout_p=dropout, is_causal=True)
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout)
+        y = y.transpose(1, 2).contiguous().view(B, T, C)  # (B, T, C)
+        return self.resid_drop(self.proj(y))
+
+
+class Block(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(cfg.d_model)
+        self.attn = CausalSelfAttention(cfg)
+        self.ln_2 = nn.LayerNorm(cfg.d_model)
+        self.mlp = nn.Sequential(
+            nn.Linear(cfg.d_model, 4 * cfg.d_model), nn.GELU(), nn.Linear(4 * cfg.d_model, cfg.d_model), nn.Dropout(cfg.resid_pdrop)
+        )
+
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None) -> torch.Tensor:
+        x = x + self.attn(self.ln_1(x), attn_mask)
+        return x + self.mlp(self.ln_2(x))
+
+
+def fourier_positions(n: int, d: int) -> torch.Tensor:
+    """(n, d) sinusoidal position vectors for indices 0..n-1."""
+    pos = torch.arange(n, dtype=torch.float32)[:, None]
+    freq = torch.exp(torch.arange(0, d, 2, dtype=torch.float32) * (-math.log(10000.0) / d))
+    pe = torch.zeros(n, d)
+    pe[:, 0::2] = torch.sin(pos * freq)
+    pe[:, 1::2] = torch.cos(pos * freq)
+    return pe
+
+
+class DecisionTransformer(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        C, K, tps = cfg.d_model, cfg.context_len, cfg.tokens_per_step
+        # the original DT's Atari state encoder, on 3 x 72 x 128 frames
+        self.state_encoder = nn.Sequential(
+            nn.Conv2d(3, 32, 8, stride=4), nn.ReLU(),
+            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
+            nn.Flatten(), nn.Linear(64 * 5 * 12, C), nn.Tanh(),
+        )
+        self.rtg_encoder = nn.Sequential(nn.Linear(1, C), nn.Tanh())
+        self.action_tokenizer = TOKENIZERS[cfg.variant](C)
+        if cfg.pe != "none":
+            self.global_pos_emb = nn.Embedding(cfg.max_timestep, C)
+            self.pos_emb = nn.Parameter(torch.zeros(1, K * tps, C))
+        if cfg.pe == "action-fourier":
+            self.register_buffer("action_pe", fourier_positions(cfg.action_tokens, C), persistent=False)
+        self.drop = nn.Dropout(cfg.embd_pdrop)
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
+        self.ln_f = nn.LayerNorm(C)
+        self.head = nn.Linear(C, sum(ACTION_NVEC), bias=False)
+        self.apply(self._init_weights)
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        if isinstance(module, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(module.weight, mean=0.0, std=0.02)
+            if isinstance(module, nn.Linear) and module.bias is not None:
+                nn.init.zeros_(module.bias)
+
+    def forward(
+        self,
+        returns_to_go: torch.Tensor,  # (B, K, 1) float
+        obs: torch.Tensor,  # (B, K, 3, 72, 128) uint8
+        actions: torch.Tensor,  # (B, K, 4) int64; the last step's are ignored when inference=True
+        timesteps: torch.Tensor,  # (B, 1) or (B, K) int64
+        mask: torch.Tensor | None = None,  # (B, K) bool, False on left padding
+        inference: bool = False,
+    ) -> torch.Tensor:
+        """Logits (B, K, 11) read at each step's state token."""
+        cfg = self.cfg
+        B, K = obs.shape[:2]
+        C, tps = cfg.d_model, cfg.tokens_per_step
+        assert K <= cfg.context_len, f"context of {K} steps exceeds the model's {cfg.context_len}"
+        states = self.state_encoder(obs.reshape(B * K, *OBS_SHAPE).float() / 255.0).view(B, K, C)  # (B, K, C)
+        rtgs = self.rtg_encoder(returns_to_go.float())  # (B, K, C)
+        acts = self.action_tokenizer(actions, states)  # (B, K, n, C)
+        if cfg.pe == "action-fourier":
+            acts = acts + self.action_pe  # (n, C) broadcast
+        tokens = torch.cat([rtgs.unsqueeze(2), states.unsqueeze(2), acts], dim=2).reshape(B, K * tps, C)  # (B, T, C)
+        if cfg.pe != "none":
+            if timesteps.shape[1] == 1:
+                glob = self.global_pos_emb(timesteps.clamp(max=cfg.max_timestep - 1))  # (B, 1, C)
+            else:
+                glob = self.global_pos_emb(timesteps.clamp(max=cfg.max_timestep - 1)).repeat_interleave(tps, dim=1)  # (B, T, C)
+            tokens = tokens + glob + self.pos_emb[:, : K * tps]
+        if inference:  # the last step holds the return-to-go and the state only
+            tokens = tokens[:, : K * tps - cfg.action_tokens]
+        T = tokens.shape[1]
+        attn_mask = None
+        if mask is not None and not bool(mask.all()):
+            keep = mask.repeat_interleave(tps, dim=1)[:, :T]  # (B, T)
+            causal = torch.ones(T, T, dtype=torch.bool, device=obs.device).tril()
+            attn_mask = causal & keep[:, None, None, :]  # (B, 1, T, T)
+            attn_mask = attn_mask | torch.eye(T, dtype=torch.bool, device=obs.device)  # padded queries see themselves
+        x = self.drop(tokens)
+        for block in self.blocks:
+            x = block(x, attn_mask)
+        x = self.ln_f(x)  # (B, T, C)
+        state_positions = torch.arange(K, device=obs.device) * tps + 1
+        return self.head(x[:, state_positions])  # (B, K, 11)
+
+    @staticmethod
+    def loss(logits: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Sum of the 4 sub-action cross-entropies, averaged over the real (unpadded) steps."""
+        total = 0.0
+        weights = None if mask is None else mask.float().flatten()
+        for j, part in enumerate(torch.split(logits, ACTION_NVEC, dim=-1)):
+            ce = F.cross_entropy(part.reshape(-1, part.shape[-1]), actions[..., j].reshape(-1), reduction="none")
+            total = total + (ce.mean() if weights is None else (ce * weights).sum() / weights.sum().clamp(min=1))
+        return total
+
+    def param_groups(self, weight_decay: float) -> list[dict]:
+        """AdamW groups: decay on Linear/Conv weight matrices only (no biases, norms, embeddings)."""
+        decay, no_decay = [], []
+        for module in self.modules():
+            for name, p in module.named_parameters(recurse=False):
+                if name == "weight" and isinstance(module, (nn.Linear, nn.Conv2d)):
+                    decay.append(p)
+                else:
+                    no_decay.append(p)
+        return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
