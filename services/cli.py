@@ -342,6 +342,38 @@ def eval_cmd(
     typer.echo(text)
 
 
+@app.command("experiment")
+def experiment(
+    data: Annotated[Path, typer.Option(help="training dataset (expert data)")],
+    out: Annotated[Path, typer.Option(help="experiment directory (runs/, report.md, report.csv, report.png)")],
+    variants: Annotated[str, typer.Option(help="comma-separated: baseline,mat,msat")] = "baseline,mat,msat",
+    pe: Annotated[str, typer.Option(help="comma-separated: standard,none")] = "standard,none",
+    seeds: Annotated[int, typer.Option(help="training seeds per combination")] = 3,
+    preset: Annotated[str, typer.Option(help="tiny, cpu or thesis")] = "cpu",
+    episodes: Annotated[int, typer.Option(help="evaluation episodes per run")] = 100,
+    action_pe: Annotated[bool, typer.Option(help="add Action-PE on MAT")] = True,
+    teacher: Annotated[Optional[str], typer.Option(help="exported APPO policy for the teacher row")] = None,
+    target_rtg: Annotated[Optional[float], typer.Option(help="initial return-to-go (default: the data's best return)")] = None,
+    envs: Annotated[int, typer.Option(help="environments stepped together in evaluation")] = 8,
+    registry: Annotated[Optional[Path], typer.Option(help="policy registry directory (for --teacher)")] = None,
+) -> None:
+    """Train and evaluate every combination over seeds; write a Table 6.3-shaped report (resumable)."""
+    from datasets import DatasetError
+    from services.experiment import ExperimentConfig, run
+
+    try:
+        config = ExperimentConfig(data=data, out=out, variants=tuple(variants.split(",")), pes=tuple(pe.split(",")),
+                                  seeds=seeds, preset=preset, episodes=episodes, action_pe=action_pe, teacher=teacher,
+                                  target_rtg=target_rtg, envs=envs, registry=registry)
+        config.combos()
+        run(config, on_event=lambda msg: typer.echo(msg))
+    except (ValueError, KeyError) as exc:
+        _fail(str(exc).strip('"'), 2)
+    except DatasetError as exc:
+        _fail(str(exc))
+    typer.echo((out / "report.md").read_text())
+
+
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
