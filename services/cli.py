@@ -271,6 +271,8 @@ def train_dt(
     sampler_mode: Annotated[Optional[str], typer.Option(help="override: dt-atari or episode")] = None,
     device: Annotated[Optional[str], typer.Option(help="override: auto, cpu or cuda")] = None,
     bf16: Annotated[Optional[bool], typer.Option(help="override: bf16 autocast")] = None,
+    eval_episodes: Annotated[int, typer.Option(help="episodes played after each epoch (0: none)")] = 10,
+    eval_envs: Annotated[int, typer.Option(help="environments stepped together in the per-epoch evaluation")] = 4,
 ) -> None:
     """Train a Decision Transformer (baseline, MAT or M-SAT) on a dataset."""
     from datasets import DatasetError, TrajectoryDataset
@@ -283,7 +285,8 @@ def train_dt(
     try:
         config = preset_config(preset, variant=variant, pe=pe, seed=seed, **overrides)
         with TrajectoryDataset.open(data) as dataset:
-            metrics = run(config, dataset, out, resume=resume)
+            evaluate_epoch = _epoch_evaluator(eval_episodes, eval_envs, float(dataset.episode_returns.max()), seed) if eval_episodes else None
+            metrics = run(config, dataset, out, resume=resume, evaluate=evaluate_epoch)
     except (ValueError, FileExistsError, FileNotFoundError) as exc:
         _fail(str(exc), 2)
     except DatasetError as exc:
@@ -292,51 +295,45 @@ def train_dt(
                f"{metrics['tokens_per_second']:.0f} tokens/s -> {out}")
 
 
+def _epoch_evaluator(episodes: int, envs: int, target: float, seed: int):
+    """Per-epoch evaluation for training: play the live model (training itself never imports workers)."""
+    from training.policy import DecisionTransformerPolicy
+    from workers.evaluation import evaluate
+
+    def evaluate_epoch(model, epoch: int) -> dict:
+        device = str(next(model.parameters()).device)
+        policy = DecisionTransformerPolicy(model, envs, target, seed=seed + epoch, policy_id=f"epoch-{epoch}", device=device)
+        result = evaluate(policy, episodes, seed=seed, num_envs=envs)
+        typer.echo(f"epoch {epoch}: return {result.mean:.2f} ± {result.std:.2f} over {episodes} episodes (target {target:.2f})")
+        return {"return_mean": result.mean, "return_std": result.std, "vest_rate": result.vest_rate}
+
+    return evaluate_epoch
+
+
 @app.command("eval")
 def eval_cmd(
     model: Annotated[str, typer.Option(help="a training run directory, 'random', or an exported APPO policy name")],
     episodes: Annotated[int, typer.Option(help="episodes to play")] = 100,
     target_rtg: Annotated[str, typer.Option(help="initial return-to-go, or 'auto' (the training data's best return)")] = "auto",
-    seed: Annotated[int, typer.Option(help="evaluation seed")] = 0,
-    envs: Annotated[int, typer.Option(help="environments stepped together")] = 8,
+    seed: Annotated[int, typer.Option(help="evaluation seed (fixes every episode's engine seed)")] = 0,
+    workers: Annotated[int, typer.Option(help="processes playing episodes in parallel (up to the core count)")] = 1,
+    envs: Annotated[int, typer.Option(help="environments stepped together per process")] = 8,
     greedy: Annotated[bool, typer.Option(help="argmax sub-actions instead of sampling")] = False,
     out: Annotated[Optional[Path], typer.Option(help="write the JSON result here too")] = None,
     registry: Annotated[Optional[Path], typer.Option(help="policy registry directory")] = None,
 ) -> None:
     """Play a Decision Transformer, the APPO expert or the random policy in the real environment (JSON result)."""
-    import json as json_
+    import os
 
-    from workers.appo_policy import ActionMixing, BatchedAppoPolicy
-    from workers.episodes import RandomBatchedPolicy
-    from workers.evaluation import evaluate
-    from workers.policies import PolicyRegistry
+    from services.policies import resolve
+    from workers.evaluation import evaluate_parallel
 
-    extra: dict = {}
     try:
-        run_dir = Path(model)
-        if model == "random":
-            policy = RandomBatchedPolicy(seed)
-        elif (run_dir / "model.pt").is_file():
-            from training.policy import DecisionTransformerPolicy
-            from training.train import load_model
-
-            dt, cfg = load_model(run_dir / "model.pt")
-            if target_rtg == "auto":
-                data = json_.loads((run_dir / "data.json").read_text())
-                target = float(data["return"]["max"])
-                extra["target_rtg_source"] = f"max episode return of the training data {data['path']}"
-            else:
-                target = float(target_rtg)
-            extra.update(target_rtg=target, variant=cfg.model.variant, pe=cfg.model.pe)
-            policy = DecisionTransformerPolicy(dt, envs, target, greedy=greedy, seed=seed, policy_id=f"dt-{cfg.model.variant}-{cfg.model.pe}")
-        else:
-            net, card = PolicyRegistry(registry).load_net(model)
-            policy = BatchedAppoPolicy(net, envs, ActionMixing(greedy=greedy), seed=seed, policy_id=model)
-        result = evaluate(policy, episodes, seed=seed, num_envs=envs)
+        source, extra = resolve(model, seed=seed, greedy=greedy, target_rtg=target_rtg, registry=registry)
+        result = evaluate_parallel(source, episodes, seed=seed, workers=min(workers, os.cpu_count() or 1), num_envs=envs)
     except (ValueError, KeyError) as exc:
         _fail(str(exc).strip('"') + " (a model is a training run directory, 'random' or an exported policy name)", 2)
-    obj = {**result.to_json(), **extra}
-    text = json_.dumps(obj, indent=2)
+    text = json.dumps({**result.to_json(), **extra, "greedy": greedy}, indent=2)
     if out is not None:
         out.write_text(text)
     typer.echo(text)

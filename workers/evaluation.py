@@ -7,6 +7,9 @@ Transformers and the random floor are evaluated by the same function.
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
+from typing import Callable
 
 import numpy as np
 
@@ -54,11 +57,11 @@ class EvalResult:
 EVAL_SEED_STREAM = 1_000_003  # evaluation episodes never reuse data-generation seeds (streams 0..W)
 
 
-def evaluate(policy: BatchedPolicy, episodes: int, seed: int = 0, num_envs: int = 8) -> EvalResult:
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
+def _play(policy: BatchedPolicy, indices: list[int], seed: int, num_envs: int) -> list:
+    """Play the episodes with these indices (episode k always has the same engine seed)."""
     runner = BatchedEpisodes(
-        min(num_envs, episodes), policy, lambda k: episode_seed(seed, EVAL_SEED_STREAM, k), record=False, max_episodes=episodes
+        min(num_envs, len(indices)), policy, lambda j: episode_seed(seed, EVAL_SEED_STREAM, indices[j]),
+        record=False, max_episodes=len(indices),
     )
     done = []
     try:
@@ -66,13 +69,42 @@ def evaluate(policy: BatchedPolicy, episodes: int, seed: int = 0, num_envs: int 
             done.extend(runner.step())
     finally:
         runner.close()
-    done.sort(key=lambda e: e.index)
-    return EvalResult(
-        policy_id=policy.policy_id,
-        episodes=episodes,
-        seed=seed,
-        returns=[e.episode_return for e in done],
-        lengths=[e.length for e in done],
-        outcomes=[e.outcome for e in done],
-        seeds=[e.seed for e in done],
-    )
+    return [(indices[e.index], e.episode_return, e.length, e.outcome, e.seed) for e in done]
+
+
+def _result(policy_id: str, episodes: int, seed: int, rows: list) -> EvalResult:
+    rows = sorted(rows)
+    return EvalResult(policy_id=policy_id, episodes=episodes, seed=seed, returns=[r[1] for r in rows],
+                      lengths=[r[2] for r in rows], outcomes=[r[3] for r in rows], seeds=[r[4] for r in rows])
+
+
+def evaluate(policy: BatchedPolicy, episodes: int, seed: int = 0, num_envs: int = 8) -> EvalResult:
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    return _result(policy.policy_id, episodes, seed, _play(policy, list(range(episodes)), seed, num_envs))
+
+
+def _play_slice(make_policy: Callable[[int, int], BatchedPolicy], worker: int, indices: list[int], seed: int, num_envs: int):
+    import torch
+
+    torch.set_num_threads(1)
+    policy = make_policy(min(num_envs, len(indices)), worker)
+    return policy.policy_id, _play(policy, indices, seed, num_envs)
+
+
+def evaluate_parallel(
+    make_policy: Callable[[int, int], BatchedPolicy], episodes: int, seed: int = 0, workers: int = 1, num_envs: int = 8
+) -> EvalResult:
+    """Episodes split over ``workers`` processes; ``make_policy(num_envs, worker)`` must be picklable.
+
+    Episode k has the same engine seed however many workers play, so results stay comparable;
+    a sampling policy's own random draws differ with the split."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    workers = max(1, min(workers, episodes))
+    if workers == 1:
+        return evaluate(make_policy(num_envs, 0), episodes, seed, num_envs)
+    slices = [list(range(w, episodes, workers)) for w in range(workers)]
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        parts = list(pool.map(_play_slice, [make_policy] * workers, range(workers), slices, [seed] * workers, [num_envs] * workers))
+    return _result(parts[0][0], episodes, seed, [row for _, rows in parts for row in rows])

@@ -44,7 +44,7 @@ def test_tiny_model_learns_the_expert_beyond_the_majority_class(expert_data, tmp
 
 def test_resume_refuses_another_config_and_continues_the_same(expert_data, tmp_path):
     out = tmp_path / "run"
-    base = ["train", "--data", expert_data / "heldout", "--out", out, "--preset", "tiny", "--variant", "mat", "--max-timesteps", 400]
+    base = ["train", "--data", expert_data / "heldout", "--out", out, "--preset", "tiny", "--variant", "mat", "--max-timesteps", 400, "--eval-episodes", 0]
     run_cli(*base)
     first = json.loads((out / "metrics.json").read_text())["step"]
     proc = run_cli(*base, check=False)
@@ -65,7 +65,9 @@ def test_bad_training_names_are_refused(expert_data, tmp_path):
 
 def test_eval_plays_a_trained_model_the_expert_and_random(expert_data, tmp_path, policy_registry):
     out = tmp_path / "run"
-    run_cli("train", "--data", expert_data / "heldout", "--out", out, "--preset", "tiny", "--variant", "msat", "--max-timesteps", 400)
+    trained = run_cli("train", "--data", expert_data / "heldout", "--out", out, "--preset", "tiny", "--variant", "msat",
+                      "--max-timesteps", 400, "--eval-episodes", 2, "--eval-envs", 2)
+    assert "epoch 1: return" in trained.stdout  # the per-epoch evaluation played the live model
     result = json.loads(run_cli("eval", "--model", out, "--episodes", 3, "--envs", 3, "--target-rtg", "auto").stdout)
     with TrajectoryDataset.open(expert_data / "heldout") as ds:
         assert result["target_rtg"] == pytest.approx(ds.episode_returns.max())
@@ -75,5 +77,9 @@ def test_eval_plays_a_trained_model_the_expert_and_random(expert_data, tmp_path,
     floor = json.loads(run_cli("eval", "--model", "random", "--episodes", 2).stdout)
     assert expert["policy_id"] == "tiny-expert" and floor["policy_id"] == "random"
     assert expert["seeds"] == floor["seeds"], "every policy is judged on the same episodes"
+    one = json.loads(run_cli("eval", "--model", "tiny-expert", "--greedy", "--episodes", 4, "--envs", 2, "--registry", policy_registry).stdout)
+    two = json.loads(run_cli("eval", "--model", "tiny-expert", "--greedy", "--episodes", 4, "--envs", 2, "--workers", 2,
+                             "--registry", policy_registry).stdout)
+    assert one["seeds"] == two["seeds"] and one["returns"] == pytest.approx(two["returns"]), "parallel = sequential when greedy"
     proc = run_cli("eval", "--model", "nonexistent", "--episodes", 2, check=False)
     assert proc.returncode == 2 and "unknown policy 'nonexistent'" in proc.stderr
