@@ -12,7 +12,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
 from datasets import ContextWindowSampler, DatasetWriter, TrajectoryDataset
 from datasets.schema import STEP_NBYTES

@@ -7,7 +7,6 @@ import logging
 import signal
 import sys
 import threading
-import time
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
@@ -321,6 +320,7 @@ def eval_cmd(
     greedy: Annotated[bool, typer.Option(help="argmax sub-actions instead of sampling")] = False,
     out: Annotated[Optional[Path], typer.Option(help="write the JSON result here too")] = None,
     registry: Annotated[Optional[Path], typer.Option(help="policy registry directory")] = None,
+    summary: Annotated[bool, typer.Option(help="print one line instead of the JSON")] = False,
 ) -> None:
     """Play a Decision Transformer, the APPO expert or the random policy in the real environment (JSON result)."""
     import os
@@ -336,7 +336,11 @@ def eval_cmd(
     text = json.dumps({**result.to_json(), **extra, "greedy": greedy}, indent=2)
     if out is not None:
         out.write_text(text)
-    typer.echo(text)
+    if summary:
+        typer.echo(f"{result.policy_id:28s} return {result.mean:6.2f} ± {result.std:5.2f} over {result.episodes} episodes, "
+                   f"vest reached {result.vest_rate:.0%}")
+    else:
+        typer.echo(text)
 
 
 @app.command("experiment")

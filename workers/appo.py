@@ -286,7 +286,7 @@ def stop(out: Path, experiment: str = AppoTrainConfig.experiment, timeout: float
             raise ProcessLookupError
     except (psutil.NoSuchProcess, ProcessLookupError):
         pid_file.unlink(missing_ok=True)
-        raise FileNotFoundError(f"{pid_file}: process {pid} is not a running corridor training (stale pid file removed)")
+        raise FileNotFoundError(f"{pid_file}: process {pid} is not a running corridor training (stale pid file removed)") from None
     def ended() -> bool:  # a zombie has ended too: its parent (maybe not us) has yet to reap it
         try:
             return proc.status() == psutil.STATUS_ZOMBIE

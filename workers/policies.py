@@ -149,6 +149,9 @@ def export_checkpoint(
             "source_checkpoint": checkpoint.name,
             "evaluation": {**result.to_json(), "actions": "sampled (temperature 1), as Sample Factory plays"},
             "command": command,
+            "training": {"sample_factory_command_line": sf_config.get("command_line"), "seed": sf_config.get("seed"),
+                         "num_workers": sf_config.get("num_workers"), "num_envs_per_worker": sf_config.get("num_envs_per_worker"),
+                         "batch_size": sf_config.get("batch_size"), "rollout": sf_config.get("rollout")},
             "sha256": sha256_file(staging / "policy.pt"),
             "bytes": (staging / "policy.pt").stat().st_size,
             "versions": versions(),
@@ -180,7 +183,7 @@ APPO policy for `{card['env_id']}` (Sample Factory 2.1.1, exported without optim
 | source checkpoint | `{card['source_checkpoint']}` |
 | policy.pt SHA-256 | `{card['sha256']}` |
 
-Produced by:
+Trained by Sample Factory with `{card['training']['sample_factory_command_line']}`; exported by:
 
 ```
 {card['command']}

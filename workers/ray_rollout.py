@@ -68,7 +68,7 @@ def run_on_ray(config, spec, progress, commit, on_progress, stop) -> None:
             if stop.is_set() and not cancelling:
                 cancelling = progress.cancelled = True
                 # one finish() per live actor; it runs after the chunk it is busy with
-                for ref, w in list(in_flight.items()):
+                for w in list(in_flight.values()):
                     in_flight[actors[w].finish.remote()] = w
             for ref in ready:
                 w = in_flight.pop(ref)

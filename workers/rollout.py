@@ -166,6 +166,13 @@ class RolloutWorker:
             self.episodes.close()
         return ChunkReport(shards, self.steps_written, returns, self.done)
 
+    def abort(self) -> None:
+        """An error: drop the open shard (committed shards stand)."""
+        if self._writer is not None:
+            self._writer.abort()
+            self._writer = None
+        self.episodes.close()
+
     def finish(self) -> list[ShardInfo]:
         """Cancellation: close the open shard with its whole episodes; drop the ones in progress."""
         self.done = True
@@ -288,6 +295,5 @@ def _run_in_process(config, spec, dataset, progress, commit, on_progress, stop) 
             if on_progress is not None:
                 on_progress(progress)
     except BaseException:
-        if worker._writer is not None:
-            worker._writer.abort()
+        worker.abort()
         raise

@@ -36,6 +36,7 @@ def test_same_seed_and_greedy_policy_give_the_same_episodes(tmp_path, policy_reg
     a = run(RolloutConfig(out=tmp_path / "a", **common), registry=reg)
     b = run(RolloutConfig(out=tmp_path / "b", **common), registry=reg)
     assert a.steps >= 300 and a.shards >= 2 and a.restarts == 0
+    assert (b.steps, b.episodes, b.shards) == (a.steps, a.episodes, a.shards)
     ea, eb = _episodes(tmp_path / "a"), _episodes(tmp_path / "b")
     assert ea.keys() == eb.keys() and len(ea) == a.episodes
     for seed in ea:
