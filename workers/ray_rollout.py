@@ -117,5 +117,9 @@ def run_on_ray(config, spec, progress, commit, on_progress, stop) -> None:
     finally:
         for actor in actors.values():
             ray.kill(actor)
+        # the killed actors' open shards were never committed: leave no temporary file behind
+        for w in range(config.workers):
+            stream = incarnations[w] * STREAMS_PER_INCARNATION + w
+            remove_temporaries(config.out, range(stream * SLOTS_PER_STREAM, (stream + 1) * SLOTS_PER_STREAM))
         if started:
             ray.shutdown()
