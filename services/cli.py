@@ -31,6 +31,11 @@ class ExportFormat(str, Enum):
     minari = "minari"
 
 
+def _message(exc: Exception) -> str:
+    """KeyError's str() adds quotes around the message; every other error reads as it is."""
+    return str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)
+
+
 def _fail(message: str, code: int = 1) -> None:
     typer.secho(message, fg=typer.colors.RED, err=True)
     raise typer.Exit(code)
@@ -148,7 +153,7 @@ def rollout(
         if policy != "random":
             reg.card(policy)  # unknown or malformed names fail here, before any work starts
     except (ValueError, KeyError) as exc:
-        _fail(str(exc).strip('"'), 2)
+        _fail(_message(exc), 2)
     bar = tqdm(total=steps, unit="step", dynamic_ncols=True)
 
     def on_progress(progress) -> None:
@@ -332,7 +337,7 @@ def eval_cmd(
         source, extra = resolve(model, seed=seed, greedy=greedy, target_rtg=target_rtg, registry=registry)
         result = evaluate_parallel(source, episodes, seed=seed, workers=min(workers, os.cpu_count() or 1), num_envs=envs)
     except (ValueError, KeyError) as exc:
-        _fail(str(exc).strip('"') + " (a model is a training run directory, 'random' or an exported policy name)", 2)
+        _fail(_message(exc) + " (a model is a training run directory, 'random' or an exported policy name)", 2)
     text = json.dumps({**result.to_json(), **extra, "greedy": greedy}, indent=2)
     if out is not None:
         out.write_text(text)
@@ -369,7 +374,7 @@ def experiment(
         config.combos()
         run(config, on_event=lambda msg: typer.echo(msg))
     except (ValueError, KeyError) as exc:
-        _fail(str(exc).strip('"'), 2)
+        _fail(_message(exc), 2)
     except DatasetError as exc:
         _fail(str(exc))
     typer.echo((out / "report.md").read_text())
