@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import dataclasses
 
+from datasets.schema import ACTION_NVEC
+
 VARIANTS = ("baseline", "mat", "msat")
 PE_MODES = ("standard", "none", "action-fourier")
-ACTION_NVEC = (3, 3, 3, 2)
 
 
 @dataclasses.dataclass(frozen=True)

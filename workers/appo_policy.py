@@ -21,8 +21,8 @@ import numpy as np
 import torch
 from torch import nn
 
-ACTION_NVEC = (3, 3, 3, 2)
-OBS_SHAPE = (3, 72, 128)
+from datasets.schema import ACTION_NVEC, OBS_SHAPE
+
 NORM_EPS = 1e-5  # Sample Factory's _NORM_EPS
 NORM_CLIP = 5.0  # Sample Factory's _DEFAULT_CLIP
 

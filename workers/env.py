@@ -28,10 +28,10 @@ import gymnasium as gym
 import numpy as np
 import vizdoom as vzd
 
+from datasets.schema import ACTION_NVEC, OBS_SHAPE
+
 ENV_ID = "corridor/DeadlyCorridor-v0"
 SF_ENV_NAME = "doom_deadly_corridor"
-OBS_SHAPE = (3, 72, 128)
-ACTION_NVEC = (3, 3, 3, 2)
 BUTTONS = ("TURN_LEFT", "TURN_RIGHT", "MOVE_FORWARD", "MOVE_BACKWARD", "MOVE_LEFT", "MOVE_RIGHT", "ATTACK")
 FRAME_SKIP = 4
 REWARD_SCALE = 0.01

@@ -22,13 +22,13 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from training.config import ACTION_NVEC, ModelConfig
+from datasets.schema import ACTION_NVEC, OBS_SHAPE
+from training.config import ModelConfig
 from training.models.baseline import BaselineActionTokenizer
 from training.models.mat import MatActionTokenizer
 from training.models.msat import MsatActionTokenizer
 
 TOKENIZERS = {"baseline": BaselineActionTokenizer, "mat": MatActionTokenizer, "msat": MsatActionTokenizer}
-OBS_SHAPE = (3, 72, 128)
 
 
 class CausalSelfAttention(nn.Module):

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import itertools
+
 import torch
 
-ACTION_NVEC = (3, 3, 3, 2)
-OFFSETS = (0, 3, 6, 9)  # where each sub-action's segment starts in the 11-wide vector
-WIDTH = 11
+from datasets.schema import ACTION_NVEC
+
+OFFSETS = (0, *itertools.accumulate(ACTION_NVEC[:-1]))  # (0, 3, 6, 9): where each sub-action's segment starts
+WIDTH = sum(ACTION_NVEC)  # 11
 
 
 def per_subaction_one_hot(actions: torch.Tensor) -> torch.Tensor:
