@@ -59,14 +59,14 @@ class ExperimentConfig:
 
 def run(config: ExperimentConfig, on_event: Callable[[str], None] = log.info) -> dict:
     from datasets import TrajectoryDataset
+    from services.policies import PolicySource
     from training.config import preset_config
-    from training.policy import DecisionTransformerPolicy
-    from training.train import load_model
     from training.train import run as train
-    from workers.appo_policy import ActionMixing, BatchedAppoPolicy
-    from workers.episodes import RandomBatchedPolicy
-    from workers.evaluation import evaluate
+    from workers.evaluation import evaluate_parallel
     from workers.policies import PolicyRegistry
+
+    def play(source: PolicySource) -> dict:  # the same seeded episodes for every row
+        return evaluate_parallel(source, config.episodes, seed=source.seed, num_envs=config.envs).to_json()
 
     if config.teacher:
         PolicyRegistry(config.registry).card(config.teacher)  # an unknown teacher fails before any training
@@ -87,19 +87,15 @@ def run(config: ExperimentConfig, on_event: Callable[[str], None] = log.info) ->
                 cfg = preset_config(config.preset, variant=variant, pe=pe, seed=seed)
                 resume = (run_dir / "model.pt").is_file()
                 metrics = train(cfg, dataset, run_dir, resume=resume, progress=False) if not _finished(run_dir) else {}
-                model, _ = load_model(run_dir / "model.pt")
-                policy = DecisionTransformerPolicy(model, config.envs, target, seed=seed, policy_id=run_dir.name)
-                result = {**evaluate(policy, config.episodes, seed=seed, num_envs=config.envs).to_json(),
+                result = {**play(PolicySource("dt", str(run_dir), seed, target_rtg=target)),
                           "variant": variant, "pe": pe, "train_seed": seed, "target_rtg": target, "train_metrics": metrics}
                 result_file.write_text(json.dumps(result, indent=2))
                 results[run_dir.name] = result
                 on_event(f"{run_dir.name}: return {result['return_mean']:.2f} ± {result['return_std']:.2f}")
-    floor = evaluate(RandomBatchedPolicy(0), config.episodes, seed=0, num_envs=config.envs).to_json()
+    floor = play(PolicySource("random", "random", 0))
     teacher = None
     if config.teacher:
-        net, _ = PolicyRegistry(config.registry).load_net(config.teacher)
-        teacher = evaluate(BatchedAppoPolicy(net, config.envs, ActionMixing(), policy_id=config.teacher),
-                           config.episodes, seed=0, num_envs=config.envs).to_json()
+        teacher = play(PolicySource("appo", config.teacher, 0, registry=str(config.registry) if config.registry else None))
     report = summarise(results, floor, teacher, config)
     write_report(report, out)
     return report

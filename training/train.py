@@ -104,7 +104,8 @@ def run(
         saved = torch.load(ckpt_path, map_location=device, weights_only=True)
         saved_config = config_from_json(json.loads(saved["config"]))
         if saved_config != config:
-            diff = {k: (v, config_to_json(config).get(k)) for k, v in config_to_json(saved_config).items() if config_to_json(config).get(k) != v}
+            saved_json, asked_json = config_to_json(saved_config), config_to_json(config)
+            diff = {k: (v, asked_json.get(k)) for k, v in saved_json.items() if asked_json.get(k) != v}
             raise ValueError(f"--resume with a different config than {ckpt_path} was trained with: {diff} (saved, requested)")
         model.load_state_dict(saved["model"])
         optimizer.load_state_dict(saved["optimizer"])

@@ -140,6 +140,18 @@ class BatchedEpisodes:
                 self.obs[i] = next_obs
         return finished
 
+    def run_to_end(self) -> list[FinishedEpisode]:
+        """Step until every episode allowed by ``max_episodes`` is finished; in start order. Closes the envs."""
+        if self.max_episodes is None:
+            raise ValueError("run_to_end needs max_episodes")
+        done: list[FinishedEpisode] = []
+        try:
+            while not self.done:
+                done.extend(self.step())
+        finally:
+            self.close()
+        return sorted(done, key=lambda e: e.index)
+
     def close(self) -> None:
         for env in self.envs:
             env.close()
@@ -148,10 +160,4 @@ class BatchedEpisodes:
 def record_episodes(count: int, policy: BatchedPolicy, seed: int, num_envs: int = 1) -> list[EpisodeBuffer]:
     """``count`` whole recorded episodes, in start order (for tests and benchmarks)."""
     runner = BatchedEpisodes(num_envs, policy, lambda k: episode_seed(seed, 0, k), max_episodes=count)
-    done: list[FinishedEpisode] = []
-    try:
-        while not runner.done:
-            done.extend(runner.step())
-    finally:
-        runner.close()
-    return [e.buffer for e in sorted(done, key=lambda e: e.index)]
+    return [e.buffer for e in runner.run_to_end()]

@@ -63,13 +63,7 @@ def _play(policy: BatchedPolicy, indices: list[int], seed: int, num_envs: int) -
         min(num_envs, len(indices)), policy, lambda j: episode_seed(seed, EVAL_SEED_STREAM, indices[j]),
         record=False, max_episodes=len(indices),
     )
-    done = []
-    try:
-        while not runner.done:
-            done.extend(runner.step())
-    finally:
-        runner.close()
-    return [(indices[e.index], e.episode_return, e.length, e.outcome, e.seed) for e in done]
+    return [(indices[e.index], e.episode_return, e.length, e.outcome, e.seed) for e in runner.run_to_end()]
 
 
 def _result(policy_id: str, episodes: int, seed: int, rows: list) -> EvalResult:
