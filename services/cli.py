@@ -362,6 +362,7 @@ def experiment(
     target_rtg: Annotated[Optional[float], typer.Option(help="initial return-to-go (default: the data's best return)")] = None,
     envs: Annotated[int, typer.Option(help="environments stepped together in evaluation")] = 8,
     registry: Annotated[Optional[Path], typer.Option(help="policy registry directory (for --teacher)")] = None,
+    report_only: Annotated[bool, typer.Option(help="train nothing: report the runs finished so far")] = False,
 ) -> None:
     """Train and evaluate every combination over seeds; write a Table 6.3-shaped report (resumable)."""
     from datasets import DatasetError
@@ -370,7 +371,7 @@ def experiment(
     try:
         config = ExperimentConfig(data=data, out=out, variants=tuple(variants.split(",")), pes=tuple(pe.split(",")),
                                   seeds=seeds, preset=preset, episodes=episodes, action_pe=action_pe, teacher=teacher,
-                                  target_rtg=target_rtg, envs=envs, registry=registry)
+                                  target_rtg=target_rtg, envs=envs, registry=registry, train=not report_only)
         config.combos()
         run(config, on_event=lambda msg: typer.echo(msg))
     except (ValueError, KeyError) as exc:

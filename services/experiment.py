@@ -45,6 +45,8 @@ class ExperimentConfig:
     envs: int = 8
     registry: Path | None = None
     """policy registry for the teacher (default: the project's)"""
+    train: bool = True
+    """False: train nothing, report the runs already finished (of a running or interrupted experiment)"""
 
     def combos(self) -> list[tuple[str, str]]:
         from training.config import ModelConfig
@@ -75,13 +77,16 @@ def run(config: ExperimentConfig, on_event: Callable[[str], None] = log.info) ->
     results: dict[str, dict] = {}
     with TrajectoryDataset.open(config.data) as dataset:
         target = config.target_rtg if config.target_rtg is not None else float(dataset.episode_returns.max())
-        for variant, pe in config.combos():
-            for seed in range(config.seeds):
+        # seed-major: an interrupted experiment has one seed of every combination before a second of any
+        for seed in range(config.seeds):
+            for variant, pe in config.combos():
                 run_dir = out / "runs" / f"{variant}__{pe}__{seed}"
                 result_file = run_dir / "eval.json"
                 if result_file.is_file():
                     results[run_dir.name] = json.loads(result_file.read_text())
                     on_event(f"{run_dir.name}: already done, {results[run_dir.name]['return_mean']:.2f}")
+                    continue
+                if not config.train:
                     continue
                 on_event(f"{run_dir.name}: training")
                 cfg = preset_config(config.preset, variant=variant, pe=pe, seed=seed)
@@ -92,10 +97,19 @@ def run(config: ExperimentConfig, on_event: Callable[[str], None] = log.info) ->
                 result_file.write_text(json.dumps(result, indent=2))
                 results[run_dir.name] = result
                 on_event(f"{run_dir.name}: return {result['return_mean']:.2f} ± {result['return_std']:.2f}")
-    floor = play(PolicySource("random", "random", 0))
+    def play_once(name: str, source: PolicySource) -> dict:  # the reference rows are kept too, for resuming
+        path = out / f"{name}.json"
+        if path.is_file() and json.loads(path.read_text()).get("episodes") == config.episodes:
+            return json.loads(path.read_text())
+        result = play(source)
+        path.write_text(json.dumps(result, indent=2))
+        return result
+
+    floor = play_once("random", PolicySource("random", "random", 0))
     teacher = None
     if config.teacher:
-        teacher = play(PolicySource("appo", config.teacher, 0, registry=str(config.registry) if config.registry else None))
+        teacher = play_once(f"teacher-{config.teacher}",
+                            PolicySource("appo", config.teacher, 0, registry=str(config.registry) if config.registry else None))
     report = summarise(results, floor, teacher, config)
     write_report(report, out)
     return report
@@ -117,8 +131,10 @@ def summarise(results: dict, floor: dict, teacher: dict | None, config: Experime
             "preset": config.preset, "data": str(config.data)}
 
 
-def _fmt(mean, std) -> str:
-    return "—" if mean is None else f"{mean:.2f} ± {std:.2f}"
+def _fmt(mean, std, n: int | None = None, of: int | None = None) -> str:
+    if mean is None:
+        return "—"
+    return f"{mean:.2f} ± {std:.2f}" + (f" [{n} of {of} seeds]" if n is not None and of is not None and n < of else "")
 
 
 def write_report(report: dict, out: Path) -> None:
@@ -133,7 +149,7 @@ def write_report(report: dict, out: Path) -> None:
         cells = []
         for c in columns:
             r = cell.get((m, c))
-            cells.append("" if r is None else _fmt(r["mean"], r["std"]) + (f" ({r['thesis']})" if r["thesis"] else ""))
+            cells.append("" if r is None else _fmt(r["mean"], r["std"], len(r["per_seed"]), report["seeds"]) + (f" ({r['thesis']})" if r["thesis"] else ""))
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     if report["teacher"]:
         t = report["teacher"]

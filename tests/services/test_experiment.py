@@ -29,5 +29,12 @@ def test_experiment_report_and_resume(random_dataset, tmp_path, policy_registry)
     assert (tmp_path / "exp" / "report.png").read_bytes()[:4] == b"\x89PNG"
     again = run_cli(*args, timeout=900)  # resumes: nothing is trained twice
     assert "training" not in again.stdout and again.stdout.count("already done") == 2
+    partial = run_cli("experiment", "--data", random_dataset, "--out", tmp_path / "exp", "--variants", "baseline,msat,mat",
+                      "--pe", "standard", "--seeds", 2, "--preset", "tiny", "--episodes", 2, "--envs", 2, "--no-action-pe",
+                      "--report-only", timeout=900)  # a report of what is finished, nothing trained
+    assert "training" not in partial.stdout and "[1 of 2 seeds]" in partial.stdout
+    assert not (tmp_path / "exp" / "runs" / "mat__standard__0").exists()
+    rows = {r["model"]: r for r in json.loads((tmp_path / "exp" / "report.json").read_text())["rows"]}
+    assert rows["MAT"]["per_seed"] == [] and rows["MAT"]["mean"] is None and len(rows["M-SAT"]["per_seed"]) == 1
     bad = run_cli("experiment", "--data", random_dataset, "--out", tmp_path / "bad", "--variants", "gato", check=False)
     assert bad.returncode == 2 and "unknown variant 'gato'" in bad.stderr
