@@ -5,6 +5,10 @@ last K steps; the last step holds only the return-to-go and the state. The globa
 to the model is the context's first step, as in training on dt-atari windows (the original
 code fed the current step at evaluation, unlike in training). Environments whose contexts
 have the same length are run in one forward pass, so no padding ever shifts positions.
+
+Each frame goes through the CNN once: the context keeps state embeddings, not frames, so a step
+costs one CNN pass (for the new frame) plus one transformer pass. With ``num_envs=1`` this is the
+server's per-session state.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ class DecisionTransformerPolicy:
         self.device = torch.device(device)
         self.generator = torch.Generator().manual_seed(seed)
         K = model.cfg.context_len
-        self._obs = [deque(maxlen=K) for _ in range(num_envs)]
+        self._states = [deque(maxlen=K) for _ in range(num_envs)]  # (d_model,) embeddings
         self._actions = [deque(maxlen=K) for _ in range(num_envs)]
         self._rtg = [deque(maxlen=K) for _ in range(num_envs)]
         self._t = [deque(maxlen=K) for _ in range(num_envs)]
@@ -35,7 +39,7 @@ class DecisionTransformerPolicy:
         self._step = np.zeros(num_envs, np.int64)
 
     def reset(self, env_index: int) -> None:
-        for buf in (self._obs, self._actions, self._rtg, self._t):
+        for buf in (self._states, self._actions, self._rtg, self._t):
             buf[env_index].clear()
         self._return_to_go[env_index] = self.target
         self._step[env_index] = 0
@@ -46,21 +50,22 @@ class DecisionTransformerPolicy:
     @torch.inference_mode()
     def act(self, obs: np.ndarray, env_indices: np.ndarray) -> np.ndarray:
         out = np.zeros((len(env_indices), 4), np.int64)
+        embedded = self.model.encode_states(torch.from_numpy(np.ascontiguousarray(obs))[:, None].to(self.device))[:, 0]  # (n, C)
         for j, i in enumerate(env_indices.tolist()):
-            self._obs[i].append(obs[j])
+            self._states[i].append(embedded[j])
             self._rtg[i].append(self._return_to_go[i])
             self._t[i].append(self._step[i])
             self._actions[i].append(np.zeros(4, np.int64))  # placeholder for the action being chosen
         groups: dict[int, list[int]] = {}
         for j, i in enumerate(env_indices.tolist()):
-            groups.setdefault(len(self._obs[i]), []).append(j)
+            groups.setdefault(len(self._states[i]), []).append(j)
         for _, rows in groups.items():
             envs = [int(env_indices[j]) for j in rows]
             rtg = torch.tensor(np.array([list(self._rtg[i]) for i in envs]), dtype=torch.float32)[..., None]  # (b, L, 1)
-            o = torch.from_numpy(np.stack([np.stack(self._obs[i]) for i in envs]))  # (b, L, 3, 72, 128)
+            states = torch.stack([torch.stack(list(self._states[i])) for i in envs])  # (b, L, C)
             a = torch.from_numpy(np.stack([np.stack(self._actions[i]) for i in envs]))  # (b, L, 4)
             t = torch.tensor([[self._t[i][0]] for i in envs], dtype=torch.int64)  # (b, 1)
-            logits = self.model(rtg.to(self.device), o.to(self.device), a.to(self.device), t.to(self.device), inference=True)
+            logits = self.model(rtg.to(self.device), None, a.to(self.device), t.to(self.device), inference=True, states=states)
             last = logits[:, -1].float().cpu()  # (b, 11)
             parts = torch.split(last, (3, 3, 3, 2), dim=-1)
             if self.greedy:

@@ -89,8 +89,12 @@ def run(
     resume: bool = False,
     evaluate: Callable[[DecisionTransformer, int], dict] | None = None,
     progress: bool = True,
+    on_step: Callable[[dict], None] | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> dict:
-    """Train; returns the final metrics. ``evaluate(model, epoch)`` runs after each epoch if given."""
+    """Train; returns the final metrics. ``evaluate(model, epoch)`` runs after each epoch if given;
+    ``on_step(metrics)`` every 10 steps; ``stop()`` true ends training early with a checkpoint
+    (the metrics then say ``stopped``; the run can be resumed)."""
     out = Path(out)
     ckpt_path = out / CHECKPOINT
     torch.manual_seed(config.seed)
@@ -133,6 +137,9 @@ def run(
     t_start = time.perf_counter()
     sample_time = 0.0
     while state["step"] < total_steps:
+        if stop is not None and stop():
+            metrics["stopped"] = True
+            break
         t0 = time.perf_counter()
         batch = batch_to_tensors(sampler.sample(), device)
         t1 = time.perf_counter()
@@ -161,7 +168,10 @@ def run(
         bar.update(1)
         bar.set_postfix(loss=f"{loss.item():.3f}", lr=f"{lr:.2e}")
         metrics = {"step": state["step"], "loss": loss.item(), "lr": lr, "tokens_per_second": tokens_per_s,
-                   "sampler_seconds_per_batch": sample_time / state["step"]}
+                   "sampler_seconds_per_batch": sample_time / state["step"], "total_steps": total_steps,
+                   "epoch": state["epoch"]}
+        if on_step is not None and (state["step"] % 10 == 0 or state["step"] == total_steps):
+            on_step(metrics)
         if state["step"] % steps_per_epoch == 0:
             state["epoch"] += 1
             save_checkpoint(ckpt_path, model, optimizer, config, state)
@@ -175,7 +185,8 @@ def run(
     bar.close()
     writer.close()
     save_checkpoint(ckpt_path, model, optimizer, config, state)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    if not metrics.get("stopped"):  # metrics.json marks a finished run
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
 
 

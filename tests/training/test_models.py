@@ -105,3 +105,37 @@ def test_unknown_names_are_refused_with_the_choices():
     assert (thesis.model.n_layer, thesis.model.n_head, thesis.model.d_model, thesis.model.context_len) == (8, 8, 128, 60)
     assert (thesis.batch_size, thesis.learning_rate, thesis.warmup, thesis.epochs, thesis.max_timesteps) == (128, 5e-3, 2000, 5, 500_000)
     assert (thesis.model.embd_pdrop, thesis.model.resid_pdrop, thesis.model.attn_pdrop) == (0.1, 0.1, 0.3)
+
+
+@pytest.mark.parametrize("variant", ["baseline", "msat"])
+def test_policy_with_cached_state_embeddings_equals_the_full_forward(variant):
+    """The playing policy keeps state embeddings, not frames; its logits must be those of a
+    forward pass over the raw frames of the same context (also once the context has rolled)."""
+    import numpy as np
+
+    from training.policy import DecisionTransformerPolicy
+
+    K = 4
+    model = _model(variant, "standard", K=K)
+    policy = DecisionTransformerPolicy(model, num_envs=2, target_return=5.0, greedy=True)
+    g = np.random.default_rng(0)
+    frames, rewards, actions = [], [], []
+    for t in range(K + 3):
+        obs = g.integers(0, 256, (2, 3, 72, 128), dtype=np.uint8)
+        chosen = policy.act(obs, np.array([0, 1]))
+        frames.append(obs)
+        actions.append(chosen)
+        # the same context, computed from raw frames
+        lo = max(0, t + 1 - K)
+        o = torch.from_numpy(np.stack(frames[lo:], 1))  # (2, L, 3, 72, 128)
+        a = torch.from_numpy(np.stack(actions[lo:], 1))
+        rtg = 5.0 - np.concatenate([np.zeros((2, 1)), np.cumsum(np.stack(rewards, 1), 1)], 1) if rewards else np.full((2, 1), 5.0)
+        rtg = torch.tensor(rtg[:, lo:], dtype=torch.float32)[..., None]
+        with torch.inference_mode():
+            logits = model(rtg, o, a, torch.full((2, 1), lo), inference=True)[:, -1]
+        expected = np.stack([p.argmax(-1).numpy() for p in torch.split(logits, (3, 3, 3, 2), -1)], -1)
+        np.testing.assert_array_equal(chosen, expected)
+        r = g.normal(size=2)
+        rewards.append(r)
+        policy.observe(0, r[0])
+        policy.observe(1, r[1])

@@ -118,13 +118,15 @@ class DecisionTransformer(nn.Module):
         timesteps: torch.Tensor,  # (B, 1) or (B, K) int64
         mask: torch.Tensor | None = None,  # (B, K) bool, False on left padding
         inference: bool = False,
+        states: torch.Tensor | None = None,  # (B, K, C) from encode_states, instead of obs (obs may be None)
     ) -> torch.Tensor:
         """Logits (B, K, 11) read at each step's state token."""
         cfg = self.cfg
-        B, K = obs.shape[:2]
+        if states is None:
+            states = self.encode_states(obs)
+        B, K = states.shape[:2]
         C, tps = cfg.d_model, cfg.tokens_per_step
         assert K <= cfg.context_len, f"context of {K} steps exceeds the model's {cfg.context_len}"
-        states = self.state_encoder(obs.reshape(B * K, *OBS_SHAPE).float() / 255.0).view(B, K, C)  # (B, K, C)
         rtgs = self.rtg_encoder(returns_to_go.float())  # (B, K, C)
         acts = self.action_tokenizer(actions, states)  # (B, K, n, C)
         if cfg.pe == "action-fourier":
@@ -142,15 +144,20 @@ class DecisionTransformer(nn.Module):
         attn_mask = None
         if mask is not None and not bool(mask.all()):
             keep = mask.repeat_interleave(tps, dim=1)[:, :T]  # (B, T)
-            causal = torch.ones(T, T, dtype=torch.bool, device=obs.device).tril()
+            causal = torch.ones(T, T, dtype=torch.bool, device=states.device).tril()
             attn_mask = causal & keep[:, None, None, :]  # (B, 1, T, T)
-            attn_mask = attn_mask | torch.eye(T, dtype=torch.bool, device=obs.device)  # padded queries see themselves
+            attn_mask = attn_mask | torch.eye(T, dtype=torch.bool, device=states.device)  # padded queries see themselves
         x = self.drop(tokens)
         for block in self.blocks:
             x = block(x, attn_mask)
         x = self.ln_f(x)  # (B, T, C)
-        state_positions = torch.arange(K, device=obs.device) * tps + 1
+        state_positions = torch.arange(K, device=states.device) * tps + 1
         return self.head(x[:, state_positions])  # (B, K, 11)
+
+    def encode_states(self, obs: torch.Tensor) -> torch.Tensor:
+        """(B, K, 3, 72, 128) uint8 frames -> (B, K, d_model) state tokens (before position encoding)."""
+        B, K = obs.shape[:2]
+        return self.state_encoder(obs.reshape(B * K, *OBS_SHAPE).float() / 255.0).view(B, K, self.cfg.d_model)
 
     @staticmethod
     def loss(logits: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
