@@ -21,7 +21,7 @@ import h5py
 import numpy as np
 
 from datasets.errors import DatasetError
-from datasets.manifest import MANIFEST_NAME, Manifest, ShardEntry, check_shard_name
+from datasets.manifest import MANIFEST_NAME, SHARD_NAME_RE, Manifest, ShardEntry, check_shard_name
 from datasets.schema import (
     ACTION_NVEC,
     DEFAULT_CODEC,
@@ -55,6 +55,17 @@ def remove_temporaries(directory: Path, slots: range) -> list[Path]:
     for slot in slots:
         tmp = Path(directory) / f".{shard_file_name(slot)}{TMP_SUFFIX}"
         if tmp.exists():
+            tmp.unlink()
+            removed.append(tmp)
+    return removed
+
+
+def remove_all_temporaries(directory: Path) -> list[Path]:
+    """Delete every writer's temporary file: only when no writer of this dataset can be alive
+    (e.g. a server restarting after a crash). Committed shards are never touched."""
+    removed = []
+    for tmp in sorted(Path(directory).glob(f".*{TMP_SUFFIX}")):
+        if tmp.is_file():
             tmp.unlink()
             removed.append(tmp)
     return removed
@@ -277,6 +288,27 @@ class DatasetWriter:
 
     def shard_writer(self, slot: int) -> ShardWriter:
         return ShardWriter(self.directory, slot, self.manifest.codec["name"], self.manifest.codec["level"])
+
+    @classmethod
+    def recover(cls, directory: Path) -> tuple["DatasetWriter", list[ShardInfo]]:
+        """After a crash of the coordinator (no writer of this dataset alive): commit the shards
+        that writers had closed (renamed into place) but the coordinator had not committed yet,
+        and delete what was still being written. Committed shards are not touched."""
+        directory = Path(directory)
+        writer = cls(directory, Manifest.load(directory))
+        remove_all_temporaries(directory)
+        listed = {s.file for s in writer.manifest.shards}
+        adopted = []
+        for path in sorted(directory.glob("shard-*.h5")):
+            if path.name in listed or not SHARD_NAME_RE.match(path.name):
+                continue
+            with h5py.File(path, "r") as h5:  # closed shards are whole: close() trims to whole episodes first
+                lengths = h5["episodes"]["length"][:]
+                returns = tuple(float(r) for r in h5["episodes"]["return"][:])
+            info = ShardInfo(path.name, int(lengths.sum()), len(lengths), sha256_of(path), path.stat().st_size, returns)
+            writer.commit(info)
+            adopted.append(info)
+        return writer, adopted
 
     def commit(self, info: ShardInfo) -> None:
         if any(s.file == info.file for s in self.manifest.shards):

@@ -200,3 +200,27 @@ def test_episode_ids_unique_across_concurrent_writers(tmp_path):
     with TrajectoryDataset.open(tmp_path / "d") as ds:
         assert ds.num_episodes == 6 and len(set(ds.episode_ids.tolist())) == 6
     assert verify_dataset(tmp_path / "d").ok
+
+
+def test_recover_commits_closed_shards_and_drops_open_ones(tmp_path):
+    """A coordinator crash between a writer's rename and the manifest commit: recovery adopts the
+    closed shard (whole episodes, real checksum), deletes the half-written one, keeps the rest."""
+    from datasets import DatasetWriter, ShardWriter
+
+    directory = write_synthetic(tmp_path / "d", [[5, 7]])
+    committed = (directory / "shard-000000.h5").read_bytes()
+    closed = ShardWriter(directory, slot=1)
+    for k in range(3):
+        closed.add_episode(synthetic_episode(4 + k, seed=100 + k))
+    closed.close()  # renamed into place, never committed
+    open_ = ShardWriter(directory, slot=2)
+    open_.add_episode(synthetic_episode(6, seed=200))
+    open_._h5.flush()
+    assert not verify_dataset(directory).ok
+    _, adopted = DatasetWriter.recover(directory)
+    assert [(a.file, a.steps, a.episodes) for a in adopted] == [("shard-000001.h5", 15, 3)]
+    assert verify_dataset(directory).ok and (directory / "shard-000000.h5").read_bytes() == committed
+    with TrajectoryDataset.open(directory) as ds:
+        assert ds.num_steps == 12 + 15 and len(ds.episode_lengths) == 5
+    _, again = DatasetWriter.recover(directory)
+    assert again == []
