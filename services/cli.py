@@ -18,6 +18,8 @@ dataset_app = typer.Typer(help="Inspect, verify and export trajectory datasets."
 appo_app = typer.Typer(help="Train the APPO expert with Sample Factory.", no_args_is_help=True)
 app.add_typer(dataset_app, name="dataset")
 app.add_typer(appo_app, name="appo")
+models_app = typer.Typer(help="Decision Transformer models the server knows.", no_args_is_help=True)
+app.add_typer(models_app, name="models")
 
 
 class Codec(str, Enum):
@@ -379,6 +381,122 @@ def experiment(
     except DatasetError as exc:
         _fail(str(exc))
     typer.echo((out / "report.md").read_text())
+
+
+@app.command("serve")
+def serve(
+    host: Annotated[Optional[str], typer.Option(help="address to bind (default 127.0.0.1; CORRIDOR_HOST)")] = None,
+    port: Annotated[Optional[int], typer.Option(help="port (default 8000; CORRIDOR_PORT)")] = None,
+    home: Annotated[Optional[Path], typer.Option(help="data root: datasets/, models/, the database (CORRIDOR_HOME)")] = None,
+    ray_address: Annotated[Optional[str], typer.Option(help="Ray cluster to join (CORRIDOR_RAY_ADDRESS); default embedded")] = None,
+) -> None:
+    """Start the REST API (uvicorn, one worker): jobs, schedules, inference sessions."""
+    import uvicorn
+    from pydantic import ValidationError
+
+    from services.api import create_app
+    from services.settings import Settings
+
+    overrides = {k: v for k, v in dict(host=host, port=port, home=home, ray_address=ray_address).items() if v is not None}
+    try:
+        settings = Settings(**overrides)
+        settings.database_path()
+    except (ValidationError, ValueError) as exc:
+        _fail(f"bad settings: {exc}", 2)
+    settings, token = settings.with_generated_token()
+    if token:
+        typer.echo(f"no CORRIDOR_TOKENS set: generated a write token for this run:\n  export CORRIDOR_TOKEN={token}", err=True)
+    app_ = create_app(settings)
+    uvicorn.run(app_, host=settings.host, port=settings.port, workers=1, log_level="info", timeout_graceful_shutdown=10)
+
+
+@models_app.command("import")
+def models_import(
+    run: Annotated[Path, typer.Argument(help="a training run directory (model.pt, data.json, metrics.json)")],
+    name: Annotated[str, typer.Option(help="model name on the server")],
+    home: Annotated[Optional[Path], typer.Option(help="the server's data root (default: CORRIDOR_HOME or ./var)")] = None,
+) -> None:
+    """Register a run trained with `corridor train` as a server model (copies its weights)."""
+    import shutil
+
+    from services.catalog import Catalog, check_name
+    from services.settings import Settings
+    from training.train import load_model
+
+    try:
+        check_name("model", name)
+        _, cfg = load_model(run / "model.pt")
+        data = json.loads((run / "data.json").read_text())
+    except (ValueError, FileNotFoundError) as exc:
+        _fail(str(exc), 2)
+    catalog = Catalog(home if home is not None else Settings().home)
+    dest = catalog.models_dir / name
+    if dest.exists():
+        _fail(f"model {name!r} already exists in {catalog.models_dir}", 2)
+    dest.mkdir(parents=True)
+    for f in ("model.pt", "data.json", "metrics.json"):
+        if (run / f).is_file():
+            shutil.copy(run / f, dest / f)
+    metrics = json.loads((run / "metrics.json").read_text()) if (run / "metrics.json").is_file() else None
+    catalog.register_dt(name, {"kind": "decision-transformer", "variant": cfg.model.variant, "pe": cfg.model.pe,
+                               "seed": cfg.seed, "dataset": data["path"], "data": {k: data[k] for k in ("episodes", "steps", "return")},
+                               "metrics": metrics, "imported_from": str(run)})
+    typer.echo(f"model {name} ({cfg.model.variant}/{cfg.model.pe}) -> {dest}")
+
+
+@app.command("play")
+def play(
+    model: Annotated[str, typer.Option(help="a model the server lists at /v1/models")],
+    url: Annotated[str, typer.Option(help="the server")] = "http://127.0.0.1:8000",
+    token: Annotated[Optional[str], typer.Option(help="bearer token (read scope); default $CORRIDOR_TOKEN", envvar="CORRIDOR_TOKEN")] = None,
+    episodes: Annotated[int, typer.Option(help="episodes to play")] = 1,
+    seed: Annotated[int, typer.Option(help="engine seed of the first episode")] = 0,
+    target_rtg: Annotated[str, typer.Option(help="initial return-to-go, or 'auto'")] = "auto",
+    wait: Annotated[float, typer.Option(help="seconds to wait for the server to be ready")] = 0.0,
+) -> None:
+    """Play episodes here against a server: the environment runs locally, actions come from a session."""
+    import time
+
+    import httpx
+
+    from workers.env import DeadlyCorridorEnv
+
+    logging.getLogger("httpx").setLevel(logging.WARNING)
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    deadline = time.time() + wait
+    with httpx.Client(base_url=url, headers=headers, timeout=60) as client:
+        while True:
+            try:
+                if client.get("/readyz").status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.time() > deadline:
+                _fail(f"no ready server at {url} (start one with `corridor serve`)")
+            time.sleep(0.5)
+        env = DeadlyCorridorEnv()
+        for k in range(episodes):
+            r = client.post("/v1/sessions", json={"model": model, "target_rtg": "auto" if target_rtg == "auto" else float(target_rtg)})
+            if r.status_code != 201:
+                _fail(f"{r.status_code}: {r.json().get('detail')}")
+            sid = r.json()["id"]
+            obs, _ = env.reset(seed=seed + k)
+            total, reward, steps, done, info = 0.0, 0.0, 0, False, {}
+            t0 = time.perf_counter()
+            while not done:
+                step = client.post(f"/v1/sessions/{sid}/step", params={"reward": reward}, content=obs.tobytes(),
+                                   headers={"content-type": "application/octet-stream"})
+                if step.status_code != 200:
+                    _fail(f"step {steps}: {step.status_code}: {step.json().get('detail')}")
+                obs, reward, term, trunc, info = env.step(step.json()["sub_actions"])
+                total += reward
+                steps += 1
+                done = term or trunc
+            client.delete(f"/v1/sessions/{sid}")
+            ms = (time.perf_counter() - t0) * 1000 / steps
+            typer.echo(f"episode {k} (seed {seed + k}): return {total:.2f}, {steps} steps, {info.get('outcome', '?')}, "
+                       f"{ms:.1f} ms per step (server + env)")
+        env.close()
 
 
 def main() -> None:

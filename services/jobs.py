@@ -1,0 +1,252 @@
+"""Server jobs: rollouts, trainings and evaluations, each run in its own Ray actor.
+
+The job functions (``rollout_job``, ``training_job``, ``evaluation_job``) are plain functions of
+their parameters, a ``report(progress)`` callback and a ``stop()`` test; ``JobActor`` runs one
+of them in a separate worker process, so a job that crashes (or is killed) takes down only that
+process. ``JobManager`` keeps the queue: it starts queued jobs up to ``max_running_jobs``, reads
+each running job's progress into the store and records how it ended.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+import traceback
+from pathlib import Path
+from typing import Callable
+
+import ray
+
+from services.store import Store
+
+log = logging.getLogger(__name__)
+
+KINDS = ("rollout", "training", "evaluation")
+
+
+# --- the job functions (run inside the job's actor) --------------------------------------------
+def rollout_job(p: dict, report: Callable[[dict], None], stop: Callable[[], bool]) -> dict:
+    from workers.appo_policy import ActionMixing
+    from workers.policies import PolicyRegistry
+    from workers.rollout import RolloutConfig, run
+
+    stop_event = threading.Event()
+    config = RolloutConfig(out=Path(p["out"]), steps=p["steps"], policy=p["policy"], workers=p["workers"],
+                           envs_per_worker=p["envs_per_worker"], seed=p["seed"], codec=p["codec"], shard_steps=p["shard_steps"],
+                           mixing=ActionMixing(greedy=p["greedy"], temperature=p["temperature"], epsilon=p["epsilon"]),
+                           address=p.get("ray_address"))
+
+    def on_progress(progress) -> None:
+        report(progress.to_json())
+        if stop():
+            stop_event.set()
+
+    progress = run(config, on_progress=on_progress, stop=stop_event, registry=PolicyRegistry(p.get("registry")))
+    return {**progress.to_json(), "dataset": p["dataset"]}
+
+
+def training_job(p: dict, report: Callable[[dict], None], stop: Callable[[], bool]) -> dict:
+    import torch
+
+    from datasets import TrajectoryDataset
+    from training.config import preset_config
+    from training.train import config_to_json, run
+
+    if p.get("threads"):
+        torch.set_num_threads(p["threads"])
+    config = preset_config(p["preset"], variant=p["variant"], pe=p["pe"], seed=p["seed"], **p["overrides"])
+    with TrajectoryDataset.open(Path(p["data"])) as dataset:
+        metrics = run(config, dataset, Path(p["out"]), progress=False, on_step=report, stop=stop)
+    return {"metrics": metrics, "config": config_to_json(config), "model": p["name"], "stopped": bool(metrics.get("stopped"))}
+
+
+def evaluation_job(p: dict, report: Callable[[dict], None], stop: Callable[[], bool]) -> dict:
+    from services.policies import PolicySource
+    from workers.evaluation import evaluate_parallel
+
+    source = PolicySource(**p["source"])
+    report({"episodes": p["episodes"], "state": "playing"})
+    result = evaluate_parallel(source, p["episodes"], seed=p["seed"], workers=p["workers"], num_envs=p["envs"])
+    return {**result.to_json(), **p["facts"], "seed": p["seed"]}
+
+
+JOB_FUNCTIONS = {"rollout": rollout_job, "training": training_job, "evaluation": evaluation_job}
+COOPERATIVE = {"rollout", "training"}  # stop() is honoured (whole episodes / a checkpoint kept); others are killed
+
+
+class JobActor:
+    """One job in one worker process. Threaded, so ``progress`` and ``cancel`` answer while ``run`` works."""
+
+    def __init__(self):
+        self._progress: dict | None = None
+        self._stop = threading.Event()
+
+    def run(self, kind: str, params: dict) -> dict:
+        import logging as _logging
+
+        _logging.basicConfig(level=_logging.INFO)
+        return JOB_FUNCTIONS[kind](params, self._report, self._stop.is_set)
+
+    def _report(self, progress: dict) -> None:
+        self._progress = dict(progress)
+
+    def progress(self) -> dict | None:
+        return self._progress
+
+    def cancel(self) -> None:
+        self._stop.set()
+
+
+@dataclasses.dataclass
+class _Running:
+    actor: object
+    result_ref: object
+    kind: str
+    cancelled: bool = False
+
+
+class JobManager:
+    def __init__(self, store: Store, *, max_running: int, poll_s: float, actor_options: Callable[[str, dict], dict] | None = None,
+                 on_finished: Callable[[dict, dict], None] | None = None):
+        self.store = store
+        self.max_running = max_running
+        self.poll_s = poll_s
+        self.actor_options = actor_options or (lambda kind, params: {})
+        self.on_finished = on_finished
+        self._running: dict[str, _Running] = {}
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._closing = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="corridor-jobs", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def submit(self, kind: str, params: dict, schedule_id: str | None = None) -> str:
+        job_id = self.store.add_job(kind, params, schedule_id)
+        self._wake.set()
+        return job_id
+
+    def cancel(self, job_id: str) -> dict:
+        with self._lock:
+            running = self._running.get(job_id)
+            if running is None:
+                self.store.finish_job(job_id, "cancelled", error="cancelled before it started")
+            else:
+                running.cancelled = True
+                if running.kind in COOPERATIVE:
+                    running.actor.cancel.remote()
+                else:
+                    ray.kill(running.actor, no_restart=True)
+        self._wake.set()
+        return self.store.job(job_id)
+
+    def close(self, grace_s: float = 30.0) -> None:
+        """Server shutdown: stop dispatching; ask cooperative jobs to stop (a rollout commits its
+        whole episodes, a training writes a checkpoint) and wait up to ``grace_s`` for them; each
+        is recorded as interrupted, with what it had done."""
+        self._closing.set()
+        self._wake.set()
+        self._thread.join(timeout=10)
+        with self._lock:
+            running = dict(self._running)
+            self._running.clear()
+        for r in running.values():
+            if r.kind in COOPERATIVE:
+                r.actor.cancel.remote()
+        refs = {r.result_ref: job_id for job_id, r in running.items() if r.kind in COOPERATIVE}
+        ready, _ = ray.wait(list(refs), num_returns=len(refs), timeout=grace_s) if refs else ([], [])
+        for job_id, r in running.items():
+            result, note = None, "the server shut down while this job was running"
+            if r.result_ref in ready:
+                try:
+                    result = ray.get(r.result_ref)
+                    note += "; it stopped cleanly (committed work kept)"
+                except Exception as exc:  # noqa: BLE001
+                    note += f"; stopping it failed: {_first_line(exc)}"
+            self.store.finish_job(job_id, "interrupted", error=note, result=result, progress=result)
+            try:
+                ray.kill(r.actor, no_restart=True)
+            except Exception:  # noqa: BLE001 - Ray may already be gone
+                pass
+
+    @property
+    def running(self) -> int:
+        return len(self._running)
+
+    # --- the loop --------------------------------------------------------------------------------
+    def _loop(self) -> None:
+        while not self._closing.is_set():
+            try:
+                self._start_queued()
+                self._poll()
+            except Exception:  # noqa: BLE001 - the loop must survive anything a job does
+                log.exception("job loop")
+            self._wake.wait(self.poll_s)
+            self._wake.clear()
+
+    def _start_queued(self) -> None:
+        with self._lock:
+            free = self.max_running - len(self._running)
+            if free <= 0 or self._closing.is_set():
+                return
+            queued = [j for j in self.store.jobs(state="queued", limit=1000)][::-1][:free]  # oldest first
+            for job in queued:
+                options = {"num_cpus": 0, "max_concurrency": 4, "max_restarts": 0, **self.actor_options(job["kind"], job["params"])}
+                actor = ray.remote(JobActor).options(**options).remote()
+                ref = actor.run.remote(job["kind"], job["params"])
+                self._running[job["id"]] = _Running(actor, ref, job["kind"])
+                self.store.update_job(job["id"], state="running", started=time.time())
+                log.info("job %s (%s) started", job["id"], job["kind"])
+
+    def _poll(self) -> None:
+        with self._lock:
+            items = list(self._running.items())
+        for job_id, running in items:
+            ready, _ = ray.wait([running.result_ref], timeout=0)
+            progress = None
+            try:
+                progress = ray.get(running.actor.progress.remote(), timeout=5)
+            except Exception:  # noqa: BLE001 - a dead actor has no progress; its result says why
+                pass
+            if not ready:
+                if progress is not None:
+                    self.store.update_job(job_id, progress=progress)
+                continue
+            self._finish(job_id, running, progress)
+
+    def _finish(self, job_id: str, running: _Running, progress: dict | None) -> None:
+        try:
+            result = ray.get(running.result_ref)
+            cancelled = running.cancelled or bool(result.get("cancelled") or result.get("stopped"))
+            self.store.finish_job(job_id, "cancelled" if cancelled else "succeeded", result=result, progress=progress)
+        except ray.exceptions.RayActorError as exc:
+            if running.cancelled:
+                self.store.finish_job(job_id, "cancelled", error="cancelled: the job's process was stopped", progress=progress)
+            else:
+                self.store.finish_job(job_id, "failed", error=f"the job's process died: {_first_line(exc)}", progress=progress)
+        except ray.exceptions.RayTaskError as exc:
+            cause = exc.cause if getattr(exc, "cause", None) is not None else exc
+            self.store.finish_job(job_id, "failed", error=f"{type(cause).__name__}: {cause}", progress=progress)
+            log.warning("job %s failed: %s", job_id, "".join(traceback.format_exception_only(type(cause), cause)).strip())
+        finally:
+            with self._lock:
+                self._running.pop(job_id, None)
+            try:
+                ray.kill(running.actor, no_restart=True)
+            except Exception:  # noqa: BLE001
+                pass
+        job = self.store.job(job_id)
+        if self.on_finished is not None and job is not None:
+            try:
+                self.on_finished(job, job.get("result") or {})
+            except Exception:  # noqa: BLE001
+                log.exception("after job %s", job_id)
+        self._wake.set()
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__

@@ -1,0 +1,165 @@
+"""Inference sessions: the server keeps each playing client's context.
+
+A session is one ``BatchedPolicy`` with a single environment slot (for a Decision Transformer,
+``DecisionTransformerPolicy``, which keeps state embeddings, so a step is one CNN pass plus one
+transformer pass). A client sends one frame and the reward of its previous action per step.
+Weights are loaded once per model and shared by that model's sessions. Idle sessions expire.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+import uuid
+
+import numpy as np
+
+from datasets.schema import ACTION_NVEC, OBS_SHAPE
+from services.catalog import Catalog
+from services.store import Store
+
+SUB_ACTIONS = ("turn", "move", "strafe", "attack")
+FRAME_BYTES = int(np.prod(OBS_SHAPE))
+
+
+class SessionError(Exception):
+    """status, message"""
+
+    def __init__(self, status: int, message: str):
+        super().__init__(message)
+        self.status = status
+
+
+@dataclasses.dataclass
+class Session:
+    id: str
+    model: str
+    policy: object
+    target_rtg: float | None
+    created: float
+    last_used: float
+    steps: int = 0
+    lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)
+
+
+def action_json(action) -> dict:
+    from workers.env import BUTTONS, action_to_buttons
+
+    return {"action": dict(zip(SUB_ACTIONS, map(int, action))), "sub_actions": [int(a) for a in action],
+            "buttons": dict(zip(BUTTONS, action_to_buttons(action)))}
+
+
+def decode_frame(data: bytes) -> np.ndarray:
+    if len(data) != FRAME_BYTES:
+        raise SessionError(422, f"frame: expected {FRAME_BYTES} bytes (uint8, {'x'.join(map(str, OBS_SHAPE))} CHW), got {len(data)}")
+    return np.frombuffer(data, np.uint8).reshape(OBS_SHAPE).copy()  # writable, as torch wants
+
+
+class Sessions:
+    def __init__(self, catalog: Catalog, store: Store, *, ttl_s: float, max_sessions: int):
+        self.catalog = catalog
+        self.store = store
+        self.ttl_s = ttl_s
+        self.max_sessions = max_sessions
+        self._sessions: dict[str, Session] = {}
+        self._weights: dict[tuple, object] = {}
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._sessions)
+
+    def load(self, name: str):
+        """(kind, weights) for a model, loaded once."""
+        model = self.catalog.model(name)  # KeyError naming the models
+        key = (name, model["card"].get("registered"), model["card"].get("sha256"))
+        with self._lock:
+            if key not in self._weights:
+                if model["kind"] == "decision-transformer":
+                    from training.train import load_model
+
+                    self._weights[key] = load_model(self.catalog.models_dir / name / "model.pt")
+                elif model["kind"] == "appo":
+                    self._weights[key] = self.catalog.registry.load_net(name)
+                else:
+                    self._weights[key] = None
+            return model, self._weights[key]
+
+    def build_policy(self, name: str, *, target_rtg: float | None, greedy: bool, seed: int):
+        model, weights = self.load(name)
+        if model["kind"] == "decision-transformer":
+            from training.policy import DecisionTransformerPolicy
+
+            dt, _ = weights
+            if target_rtg is None:
+                target_rtg = float(model["card"]["data"]["return"]["max"])
+            return DecisionTransformerPolicy(dt, 1, target_rtg, greedy=greedy, seed=seed, policy_id=name), target_rtg
+        if model["kind"] == "appo":
+            from workers.appo_policy import ActionMixing, BatchedAppoPolicy
+
+            net, _ = weights
+            return BatchedAppoPolicy(net, 1, ActionMixing(greedy=greedy), seed=seed, policy_id=name), None
+        from workers.episodes import RandomBatchedPolicy
+
+        return RandomBatchedPolicy(seed), None
+
+    def open(self, name: str, *, target_rtg: float | None, greedy: bool, seed: int) -> Session:
+        self.expire()
+        if len(self._sessions) >= self.max_sessions:
+            raise SessionError(429, f"{len(self._sessions)} sessions are open (the limit is {self.max_sessions}); end one first")
+        policy, target = self.build_policy(name, target_rtg=target_rtg, greedy=greedy, seed=seed)
+        policy.reset(0)
+        now = time.time()
+        session = Session(uuid.uuid4().hex[:16], name, policy, target, now, now)
+        with self._lock:
+            self._sessions[session.id] = session
+        self.store.add_session(session.id, name, target)
+        return session
+
+    def get(self, session_id: str) -> Session:
+        session = self._sessions.get(session_id)
+        if session is None:
+            row = self.store.session(session_id)
+            if row is None:
+                raise SessionError(404, f"no session {session_id!r}")
+            raise SessionError(410, f"session {session_id!r} is {row['state']}; open a new one")
+        return session
+
+    def step(self, session_id: str, frame: np.ndarray, reward: float) -> dict:
+        session = self.get(session_id)
+        with session.lock:
+            if session.steps > 0:
+                session.policy.observe(0, float(reward))  # the reward of the previous action
+            action = session.policy.act(frame[None], np.array([0]))[0]
+            session.steps += 1
+            session.last_used = time.time()
+            steps = session.steps
+        if steps % 50 == 1:
+            self.store.touch_session(session_id, steps)
+        assert len(action) == len(ACTION_NVEC)
+        return {"session": session_id, "step": steps - 1, **action_json(action)}
+
+    def close(self, session_id: str, state: str = "closed") -> dict:
+        session = self.get(session_id)
+        with self._lock:
+            self._sessions.pop(session_id, None)
+        self.store.touch_session(session_id, session.steps)
+        self.store.end_session(session_id, state)
+        return self.store.session(session_id)
+
+    def expire(self) -> int:
+        now = time.time()
+        idle = [s.id for s in list(self._sessions.values()) if now - s.last_used > self.ttl_s]
+        for session_id in idle:
+            try:
+                self.close(session_id, "expired")
+            except SessionError:
+                pass
+        return len(idle)
+
+    def close_all(self) -> None:
+        for session_id in list(self._sessions):
+            try:
+                self.close(session_id, "closed")
+            except SessionError:
+                pass

@@ -1,0 +1,75 @@
+"""Server settings: pydantic-settings, environment prefix ``CORRIDOR_`` (see the README's table).
+
+One ``Settings`` object is built at start-up (``corridor serve`` passes its flags in as
+overrides) and handed to ``create_app``; nothing else reads the environment.
+"""
+
+from __future__ import annotations
+
+import secrets
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+Scope = Literal["read", "write"]
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="CORRIDOR_", extra="ignore")
+
+    host: str = "127.0.0.1"
+    """address uvicorn binds; anything but loopback must be asked for"""
+    port: int = Field(8000, ge=0, le=65535)
+    home: Path = Path("var")
+    """data root: datasets/, models/ (trained Decision Transformers) and the default database"""
+    database_url: str | None = None
+    """sqlite:///PATH (default: sqlite:///<home>/corridor.db)"""
+    ray_address: str | None = None
+    """Ray cluster to run jobs on (e.g. 'auto' or 'ray://head:10001'); empty: an embedded local Ray"""
+    tokens: dict[str, Scope] = Field(default_factory=dict)
+    """bearer token -> 'read' (GET, inference) or 'write' (also jobs and schedules), as JSON;
+    empty: one write token is generated at start-up and printed"""
+    policy_registry: Path | None = None
+    """exported APPO policies (default: the project's models/policies)"""
+    session_ttl_s: float = Field(600.0, gt=0)
+    """an inference session unused this long is closed"""
+    max_sessions: int = Field(64, ge=1)
+    max_body_bytes: int = Field(4 * 1024 * 1024, ge=1024)
+    """request bodies above this get 413 (a 60-frame base64 /v1/act is ~2.3 MB)"""
+    max_running_jobs: int = Field(1, ge=1)
+    """jobs that run at once; later ones wait in the queue"""
+    max_queued_jobs: int = Field(16, ge=0)
+    """jobs waiting beyond this get 429"""
+    max_rollout_steps: int = Field(2_000_000, ge=1)
+    max_rollout_workers: int = Field(16, ge=1)
+    max_eval_episodes: int = Field(1000, ge=1)
+    eval_workers: int = Field(1, ge=1)
+    """processes one evaluation job plays its episodes in"""
+    min_schedule_interval_s: float = Field(1.0, gt=0)
+    torch_threads: int | None = Field(None, ge=1, le=256)
+    """intra-op threads of the server's inference (default: torch's, one per core)"""
+    job_poll_s: float = Field(0.5, gt=0)
+    """how often the server reads a running job's progress"""
+
+    @field_validator("tokens")
+    @classmethod
+    def _tokens_long_enough(cls, tokens: dict[str, Scope]) -> dict[str, Scope]:
+        for token in tokens:
+            if len(token) < 16:
+                raise ValueError("every token must have at least 16 characters")
+        return tokens
+
+    def database_path(self) -> Path:
+        url = self.database_url or f"sqlite:///{self.home / 'corridor.db'}"
+        if not url.startswith("sqlite:///"):
+            raise ValueError(f"database_url {url!r}: only sqlite:///PATH is supported")
+        return Path(url[len("sqlite:///"):])
+
+    def with_generated_token(self) -> tuple["Settings", str | None]:
+        """If no token is configured, add a random write token and return it (to print once)."""
+        if self.tokens:
+            return self, None
+        token = secrets.token_urlsafe(24)
+        return self.model_copy(update={"tokens": {token: "write"}}), token

@@ -1,0 +1,302 @@
+"""The REST service end to end: the real `corridor serve` on a loopback port, embedded Ray, the real
+environment, real HDF5 datasets and models, at tiny sizes."""
+
+from __future__ import annotations
+
+import base64
+import signal
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from harness import READ, WRITE, Server, wait_for
+
+pytestmark = pytest.mark.timeout(900)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory, policy_registry):
+    srv = Server(tmp_path_factory.mktemp("server") / "home", policy_registry).start()
+    yield srv
+    srv.kill()
+
+
+@pytest.fixture(scope="module")
+def api(server):
+    with server.client(WRITE) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def dataset(api):
+    """A rollout job through the API: 2 workers (Ray actors) of the exported tiny expert."""
+    r = api.post("/v1/rollouts", json={"dataset": "walk", "policy": "tiny-expert", "steps": 300, "workers": 2,
+                                       "envs_per_worker": 2, "seed": 3, "shard_steps": 100})
+    assert r.status_code == 202, r.text
+    job = wait_for(api, f"/v1/rollouts/{r.json()['id']}")
+    assert job["state"] == "succeeded", job
+    return job
+
+
+@pytest.fixture(scope="module")
+def model(api, dataset):
+    r = api.post("/v1/trainings", json={"dataset": "walk", "variant": "msat", "preset": "tiny", "seed": 1, "name": "tiny-msat"})
+    assert r.status_code == 202, r.text
+    job = wait_for(api, f"/v1/trainings/{r.json()['id']}")
+    assert job["state"] == "succeeded", job
+    return job
+
+
+def test_health_auth_and_scopes(server):
+    with server.client(None) as anon, server.client("not-a-token-at-all") as bad, server.client(READ) as reader:
+        assert anon.get("/healthz").json() == {"status": "ok"}
+        ready = anon.get("/readyz")
+        assert ready.status_code == 200 and all(ready.json()["checks"].values())
+        r = anon.get("/v1/models")
+        assert r.status_code == 401 and "bearer token" in r.json()["detail"] and r.headers["www-authenticate"] == "Bearer"
+        assert bad.get("/v1/models").status_code == 401 and bad.get("/v1/models").json()["detail"] == "unknown bearer token"
+        assert {m["name"] for m in reader.get("/v1/models").raise_for_status().json()} >= {"tiny-expert", "random"}
+        r = reader.post("/v1/rollouts", json={"dataset": "nope", "policy": "random", "steps": 10})
+        assert r.status_code == 403 and "needs scope 'write'" in r.json()["detail"]
+        assert reader.post("/v1/schedules", json={"model": "random", "interval_s": 60}).status_code == 403
+        assert not (server.home / "datasets" / "nope").exists()
+        assert "openapi" in anon.get("/openapi.json").json() and anon.get("/docs").status_code == 200
+
+
+def test_rollout_job_writes_a_valid_dataset(api, dataset, server):
+    from datasets import TrajectoryDataset, verify_dataset
+
+    assert dataset["steps"] >= 300 and dataset["episodes"] >= 1 and dataset["mean_return"] is not None
+    info = api.get("/v1/datasets/walk").raise_for_status().json()
+    assert info["steps"] == dataset["steps"] and info["episodes"] == dataset["episodes"]
+    assert info["provenance"]["policy"]["id"] == "tiny-expert" and info["path"] == "walk"  # no server paths leak
+    path = server.home / "datasets" / "walk"
+    assert verify_dataset(path).ok
+    with TrajectoryDataset.open(path) as ds:
+        assert ds.num_steps == dataset["steps"] and abs(float(ds.episode_returns.mean()) - dataset["mean_return"]) < 1e-4
+    assert any(d["name"] == "walk" for d in api.get("/v1/datasets").json())
+    assert dataset["id"] in {j["id"] for j in api.get("/v1/rollouts").json()}
+    again = api.post("/v1/rollouts", json={"dataset": "walk", "policy": "random", "steps": 10})
+    assert again.status_code == 409 and "already exists" in again.text
+
+
+def test_cancelled_rollout_keeps_whole_committed_episodes(api, server):
+    from datasets import TrajectoryDataset, verify_dataset
+
+    r = api.post("/v1/rollouts", json={"dataset": "long", "policy": "random", "steps": 200_000, "workers": 1,
+                                       "envs_per_worker": 2, "shard_steps": 64})
+    job_id = r.json()["id"]
+    wait_for(api, f"/v1/rollouts/{job_id}", done=lambda b: b["steps"] > 0, timeout=120)
+    assert api.delete(f"/v1/rollouts/{job_id}").status_code == 200
+    job = wait_for(api, f"/v1/rollouts/{job_id}")
+    assert job["state"] == "cancelled" and 0 < job["steps"] < 200_000
+    path = server.home / "datasets" / "long"
+    assert verify_dataset(path).ok
+    with TrajectoryDataset.open(path) as ds:
+        assert ds.num_steps == job["steps"]
+
+
+def test_training_job_registers_its_model(api, model):
+    assert model["model"] == "tiny-msat" and model["result"]["metrics"]["step"] == model["result"]["metrics"]["total_steps"]
+    assert np.isfinite(model["progress"]["loss"])
+    card = api.get("/v1/models/tiny-msat").raise_for_status().json()
+    assert card["kind"] == "decision-transformer" and card["card"]["variant"] == "msat" and card["card"]["dataset"] == "walk"
+    assert api.post("/v1/trainings", json={"dataset": "walk", "preset": "tiny", "name": "tiny-msat"}).status_code == 409
+
+
+def test_evaluation_job_equals_local_evaluation(api, model, server):
+    """Greedy play is deterministic: the server's result must be what `corridor eval` computes here."""
+    from services.policies import PolicySource
+    from workers.evaluation import evaluate_parallel
+
+    r = api.post("/v1/evaluations", json={"model": "tiny-msat", "episodes": 3, "seed": 5, "greedy": True, "target_rtg": 3.0})
+    assert r.status_code == 202, r.text
+    job = wait_for(api, f"/v1/evaluations/{r.json()['id']}")
+    assert job["state"] == "succeeded", job
+    res = job["result"]
+    local = evaluate_parallel(PolicySource("dt", str(server.home / "models" / "tiny-msat"), 5, True, 3.0), 3, seed=5, num_envs=3)
+    assert res["returns"] == pytest.approx(local.returns) and res["lengths"] == local.lengths and res["target_rtg"] == 3.0
+    assert res["variant"] == "msat" and len(res["seeds"]) == 3
+    history = api.get("/v1/models/tiny-msat/evaluations").json()
+    assert job["id"] in [h["id"] for h in history]
+
+
+def test_schedule_fires_once_per_slot_and_records_results(api, model):
+    r = api.post("/v1/schedules", json={"latest_variant": "msat", "interval_s": 2, "episodes": 1, "seed": 2})
+    assert r.status_code == 201, r.text
+    sid = r.json()["id"]
+    body = wait_for(api, f"/v1/schedules/{sid}", done=lambda b: sum(run["state"] == "succeeded" for run in b["runs"]) >= 2, timeout=120)
+    assert api.delete(f"/v1/schedules/{sid}").status_code == 204
+    runs = [run for run in body["runs"] if run["state"] == "succeeded"]
+    assert all(run["model"] == "tiny-msat" and run["result"]["episodes"] == 1 for run in runs)
+    slots = [run["slot"] for run in body["runs"]]
+    assert len(slots) == len(set(slots))  # one firing per slot
+    n = len(api.get("/v1/evaluations").json())
+    time.sleep(4.5)
+    assert len(api.get("/v1/evaluations").json()) == n and api.get(f"/v1/schedules/{sid}").status_code == 404
+    evaluated = [h for h in api.get("/v1/models/tiny-msat/evaluations").json() if h["schedule_id"] == sid]
+    assert len(evaluated) >= 2
+
+
+def test_session_plays_a_whole_episode_like_local_play(server, model):
+    """An episode played through the session API (raw frames) equals the same greedy policy played here."""
+    from services.policies import PolicySource
+    from workers.env import DeadlyCorridorEnv
+
+    with server.client(READ) as c:  # inference needs only the read scope
+        r = c.post("/v1/sessions", json={"model": "tiny-msat", "target_rtg": 4.0, "greedy": True})
+        assert r.status_code == 201, r.text
+        sid = r.json()["id"]
+        env = DeadlyCorridorEnv()
+        seed = 11
+        obs, _ = env.reset(seed=seed)
+        total, reward, steps, done = 0.0, 0.0, 0, False
+        actions = []
+        while not done:
+            step = c.post(f"/v1/sessions/{sid}/step", params={"reward": reward}, content=obs.tobytes(),
+                          headers={"content-type": "application/octet-stream"})
+            assert step.status_code == 200, step.text
+            body = step.json()
+            assert body["step"] == steps and sum(body["buttons"].values()) <= 4
+            action = np.array(body["sub_actions"])
+            actions.append(action)
+            obs, reward, term, trunc, _ = env.step(action)
+            total += reward
+            steps += 1
+            done = term or trunc
+        env.close()
+        assert c.get(f"/v1/sessions/{sid}").json()["steps"] == steps
+        assert c.delete(f"/v1/sessions/{sid}").json()["state"] == "closed"
+        gone = c.post(f"/v1/sessions/{sid}/step", content=obs.tobytes(), headers={"content-type": "application/octet-stream"})
+        assert gone.status_code == 410 and "closed" in gone.json()["detail"]
+    # the same greedy policy, played here on the same engine seed: the same actions, the same return
+    policy = PolicySource("dt", str(server.home / "models" / "tiny-msat"), 0, True, 4.0)(1)
+    env = DeadlyCorridorEnv()
+    obs, _ = env.reset(seed=seed)
+    local_actions, local_total, done = [], 0.0, False
+    policy.reset(0)
+    while not done:
+        action = policy.act(obs[None], np.array([0]))[0]
+        local_actions.append(action)
+        obs, reward, term, trunc, _ = env.step(action)
+        policy.observe(0, reward)
+        local_total += reward
+        done = term or trunc
+    env.close()
+    assert steps > 1 and np.array_equal(np.array(actions), np.array(local_actions)) and total == pytest.approx(local_total)
+
+
+def test_json_frames_act_and_bad_frames(server, model):
+    g = np.random.default_rng(0)
+    frame = g.integers(0, 256, (3, 72, 128), dtype=np.uint8)
+    b64 = base64.b64encode(frame.tobytes()).decode()
+    with server.client(READ) as c:
+        sid = c.post("/v1/sessions", json={"model": "tiny-msat", "target_rtg": 4.0, "greedy": True}).json()["id"]
+        first = c.post(f"/v1/sessions/{sid}/step", json={"frame": b64, "reward": 0.0})
+        assert first.status_code == 200, first.text
+        act = c.post("/v1/act", json={"model": "tiny-msat", "frames": [b64], "target_rtg": 4.0}).json()
+        assert act["sub_actions"] == first.json()["sub_actions"]  # stateless and session paths agree
+        cases = [
+            (dict(content=b"\0" * 100, headers={"content-type": "application/octet-stream"}), 422, "expected 27648 bytes"),
+            (dict(json={"frame": "###", "reward": 0}), 422, "not valid base64"),
+            (dict(json={"frame": base64.b64encode(b"12").decode()}), 422, "expected 27648 bytes"),
+            (dict(json={"reward": 0}), 422, "frame"),
+            (dict(content=b"x", headers={"content-type": "text/plain"}), 415, "application/octet-stream"),
+        ]
+        for kw, status, text in cases:
+            r = c.post(f"/v1/sessions/{sid}/step", **kw)
+            assert r.status_code == status and text in r.text, (kw.get("headers"), r.status_code, r.text)
+        assert c.post("/v1/sessions/0123456789abcdef/step", json={"frame": b64}).status_code == 404
+        r = c.post("/v1/act", json={"model": "tiny-expert", "frames": [b64]})
+        assert r.status_code == 422 and "Decision Transformer" in r.text
+        r = c.post("/v1/act", json={"model": "tiny-msat", "frames": [b64, b64], "actions": [[0, 0, 0, 5]], "rewards": [0.0]})
+        assert r.status_code == 422 and "actions[0]" in r.text
+
+
+def test_bad_input_names_the_field_and_the_choices(api):
+    def detail(r):
+        assert 400 <= r.status_code < 500, (r.status_code, r.text)
+        return r.text
+
+    assert "'baseline', 'mat' or 'msat'" in detail(api.post("/v1/trainings", json={"dataset": "walk", "variant": "gato"}))
+    assert "standard" in detail(api.post("/v1/trainings", json={"dataset": "walk", "pe": "rope"}))
+    text = detail(api.post("/v1/trainings", json={"dataset": "nothere", "preset": "tiny"}))
+    assert "unknown dataset 'nothere'" in text and '"dataset"' in text
+    assert "expected a int" in detail(api.post("/v1/trainings", json={"dataset": "walk", "overrides": {"n_layer": "x"}}))
+    assert "unknown setting 'nope'" in detail(api.post("/v1/trainings", json={"dataset": "walk", "overrides": {"nope": 1}}))
+    text = detail(api.post("/v1/evaluations", json={"model": "nobody"}))
+    assert "unknown model 'nobody'" in text and "tiny-expert" in text
+    text = detail(api.post("/v1/rollouts", json={"dataset": "x1", "policy": "nobody", "steps": 10}))
+    assert "unknown policy 'nobody'" in text and "random" in text
+    for bad in ("../etc", "a/b", "..", "A"):
+        r = api.post("/v1/rollouts", json={"dataset": bad, "policy": "random", "steps": 10})
+        assert r.status_code == 422 and "pattern" in r.text and r.json()["detail"][0]["loc"] == ["body", "dataset"]
+    assert api.get("/v1/datasets/..%2F..%2Fetc").status_code in (404, 422)
+    assert api.get("/v1/models/%2E%2E").status_code in (404, 422)
+    text = detail(api.post("/v1/schedules", json={"model": "random", "cron": "61 * * * *"}))
+    assert '"cron"' in text and "minute hour day month weekday" in text
+    assert "exactly one of cron and interval_s" in detail(api.post("/v1/schedules", json={"model": "random"}))
+    assert "exactly one of model and latest_variant" in detail(api.post("/v1/schedules", json={"interval_s": 5}))
+    r = api.post("/v1/evaluations", content=b"{" + b" " * (5 * 1024 * 1024) + b"}", headers={"content-type": "application/json"})
+    assert r.status_code == 413 and "max_body_bytes" in r.text
+    assert api.post("/v1/rollouts", content=b"not json", headers={"content-type": "application/json"}).status_code == 422
+    assert api.get("/v1/rollouts/not-an-id").status_code == 422 and api.get("/v1/rollouts/0123456789abcdef").status_code == 404
+
+
+def test_metrics_are_prometheus_text(server, dataset):
+    with server.client(None) as c:
+        c.get("/healthz")
+        text = c.get("/metrics").text
+    assert 'corridor_http_request_duration_seconds_count{method="GET",route="/healthz",status="200"}' in text
+    assert 'corridor_jobs{kind="rollout",state="succeeded"}' in text and "corridor_sessions_open" in text
+
+
+def test_restart_keeps_jobs_and_schedules_and_marks_the_running_job_interrupted(tmp_path, policy_registry):
+    from datasets import verify_dataset
+
+    srv = Server(tmp_path / "home", policy_registry).start()
+    try:
+        with srv.client() as c:
+            done = c.post("/v1/rollouts", json={"dataset": "small", "policy": "random", "steps": 40, "workers": 0,
+                                                "envs_per_worker": 2}).json()
+            assert wait_for(c, f"/v1/rollouts/{done['id']}")["state"] == "succeeded"
+            sched = c.post("/v1/schedules", json={"model": "random", "cron": "0 3 * * *", "episodes": 2}).json()
+            long = c.post("/v1/rollouts", json={"dataset": "crash", "policy": "random", "steps": 500_000, "workers": 1,
+                                                "envs_per_worker": 2, "shard_steps": 64}).json()
+            wait_for(c, f"/v1/rollouts/{long['id']}", done=lambda b: b["steps"] > 0, timeout=120)
+        srv.stop(signal.SIGKILL)  # a crash: no shutdown code runs
+        srv.start()
+        with srv.client(READ) as c:
+            jobs = {j["id"]: j for j in c.get("/v1/rollouts").json()}
+            assert jobs[done["id"]]["state"] == "succeeded" and jobs[done["id"]]["steps"] >= 40
+            assert jobs[long["id"]]["state"] == "interrupted" and "server stopped" in jobs[long["id"]]["error"]
+            crashed = jobs[long["id"]]
+            assert [s["id"] for s in c.get("/v1/schedules").json()] == [sched["id"]]
+            assert c.get(f"/v1/schedules/{sched['id']}").json()["next_run"] is not None
+        report = verify_dataset(srv.home / "datasets" / "crash")  # committed shards intact, temporaries cleared
+        assert report.ok, report
+        from datasets import TrajectoryDataset
+
+        with TrajectoryDataset.open(srv.home / "datasets" / "crash") as ds:  # the job reports what the dataset holds
+            assert ds.num_steps == crashed["steps"] > 0 and len(ds.episode_lengths) == crashed["episodes"]
+        with srv.client() as c:
+            third = c.post("/v1/rollouts", json={"dataset": "graceful", "policy": "random", "steps": 500_000, "workers": 1,
+                                                 "envs_per_worker": 2, "shard_steps": 64}).json()
+            wait_for(c, f"/v1/rollouts/{third['id']}", done=lambda b: b["steps"] > 0, timeout=120)
+        proc = srv.proc
+        srv.stop(signal.SIGTERM)  # graceful: uvicorn's shutdown and the lifespan's run
+        log = srv.log.read_text()  # uvicorn re-raises the signal once it has shut down: -15
+        assert proc.returncode in (0, -signal.SIGTERM) and "Application shutdown complete" in log and "Traceback" not in log
+        srv.start()
+        with srv.client(READ) as c:
+            assert c.get(f"/v1/rollouts/{long['id']}").json()["state"] == "interrupted"
+            job = c.get(f"/v1/rollouts/{third['id']}").json()
+            assert job["state"] == "interrupted" and "shut down" in job["error"]
+            assert len(c.get("/v1/rollouts").json()) == 3
+        assert "stopped cleanly" in job["error"] and verify_dataset(srv.home / "datasets" / "graceful").ok
+        with TrajectoryDataset.open(srv.home / "datasets" / "graceful") as ds:
+            assert ds.num_steps == job["steps"] > 0
+    finally:
+        srv.kill()
