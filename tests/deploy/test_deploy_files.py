@@ -1,0 +1,668 @@
+"""Offline checks of deploy/: the Dockerfile, the Kubernetes/KubeRay manifests, the Ray
+cluster-launcher config. No Docker, no cluster, no network.
+
+Built-in Kubernetes kinds (and the pod templates inside the ray.io kinds) are validated against
+the JSON schemas that ``kubernetes-validate`` ships, in strict mode; the ray.io CRDs are checked
+structurally; RayJob entrypoints and the image's CMD are parsed by the real ``corridor`` command.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[2]
+DEPLOY = REPO / "deploy"
+K8S = DEPLOY / "k8s"
+DOCKERFILE = DEPLOY / "Dockerfile"
+DOCKERIGNORE = DEPLOY / "Dockerfile.dockerignore"
+LAUNCHER = DEPLOY / "ray-cluster.yaml"
+
+# The oldest Kubernetes minor these manifests target; its schemas validate the built-in kinds
+# (kubernetes-validate 1.37 ships the schemas of 1.25 ... 1.37).
+K8S_VERSION = "1.32"
+BUILTIN_KINDS = {"Deployment", "Service", "PersistentVolumeClaim", "Secret"}
+RAY_KINDS = {"RayCluster", "RayJob"}
+# The server's settings as documented (used when services.settings cannot be imported).
+DOCUMENTED_SETTINGS = {
+    "CORRIDOR_HOST", "CORRIDOR_PORT", "CORRIDOR_HOME", "CORRIDOR_DATABASE_URL", "CORRIDOR_RAY_ADDRESS",
+    "CORRIDOR_TOKENS", "CORRIDOR_POLICY_REGISTRY", "CORRIDOR_SESSION_TTL_S", "CORRIDOR_MAX_BODY_BYTES",
+    "CORRIDOR_MAX_RUNNING_JOBS",
+}
+RAY_CLIENT_PORT = 10001
+DATA_MOUNT = "/data"
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def yaml_files() -> list[Path]:
+    return sorted(p for p in DEPLOY.rglob("*") if p.suffix in (".yaml", ".yml"))
+
+
+@functools.lru_cache(maxsize=None)
+def _parsed(path: Path) -> str:
+    return json.dumps([doc for doc in yaml.safe_load_all(path.read_text()) if doc is not None])
+
+
+def load_docs(path: Path) -> list:
+    """The documents of a YAML file (a fresh copy each call: callers may modify it)."""
+    return json.loads(_parsed(path))
+
+
+def k8s_docs() -> list[tuple[Path, dict]]:
+    return [(path, doc) for path in sorted(K8S.rglob("*.yaml")) for doc in load_docs(path)]
+
+
+def the(kind: str, name: str | None = None) -> dict:
+    found = [doc for _, doc in k8s_docs() if doc.get("kind") == kind and name in (None, doc["metadata"]["name"])]
+    assert len(found) == 1, f"expected one {kind}{' ' + name if name else ''} under deploy/k8s, found {len(found)}"
+    return found[0]
+
+
+def doc_id(item) -> str:
+    path, doc = item
+    return f"{path.relative_to(DEPLOY)}:{doc.get('kind')}/{doc.get('metadata', {}).get('name')}"
+
+
+def ray_cluster() -> dict:
+    return the("RayCluster")
+
+
+def rayjob(component: str) -> dict:
+    jobs = [doc for _, doc in k8s_docs()
+            if doc.get("kind") == "RayJob" and doc["metadata"].get("labels", {}).get("app.kubernetes.io/component") == component]
+    assert len(jobs) == 1, f"expected one RayJob labelled app.kubernetes.io/component={component}, found {len(jobs)}"
+    return jobs[0]
+
+
+def api_deployment() -> dict:
+    return the("Deployment")
+
+
+def api_container() -> dict:
+    containers = api_deployment()["spec"]["template"]["spec"]["containers"]
+    assert len(containers) == 1, "the API pod runs one container"
+    return containers[0]
+
+
+def cluster_specs() -> list[tuple[str, dict]]:
+    """Every RayCluster spec: the RayCluster's and each RayJob's own rayClusterSpec."""
+    specs = [(f"RayCluster/{ray_cluster()['metadata']['name']}", ray_cluster()["spec"])]
+    specs += [(f"RayJob/{doc['metadata']['name']}", doc["spec"]["rayClusterSpec"])
+              for _, doc in k8s_docs() if doc.get("kind") == "RayJob" and "rayClusterSpec" in doc["spec"]]
+    return specs
+
+
+def groups(spec: dict) -> list[tuple[str, dict]]:
+    return [("head", spec["headGroupSpec"])] + [(g.get("groupName", "?"), g) for g in spec["workerGroupSpecs"]]
+
+
+def pod_specs() -> list[tuple[str, dict]]:
+    """Every pod spec that runs the corridor image: Ray heads/workers and the API server."""
+    pods = [(f"{where} group {name}", group["template"]["spec"]) for where, spec in cluster_specs() for name, group in groups(spec)]
+    pods.append(("Deployment/" + api_deployment()["metadata"]["name"], api_deployment()["spec"]["template"]["spec"]))
+    return pods
+
+
+def quantity_bytes(value) -> float:
+    """A Kubernetes memory quantity (e.g. 4Gi, 512M, 1e9) in bytes."""
+    units = {"Ki": 2**10, "Mi": 2**20, "Gi": 2**30, "Ti": 2**40, "k": 1e3, "K": 1e3, "M": 1e6, "G": 1e9, "T": 1e12}
+    match = re.fullmatch(r"([0-9.e+]+)([KMGT]i?|k)?", str(value))
+    assert match, f"not a memory quantity: {value!r}"
+    return float(match.group(1)) * units.get(match.group(2) or "", 1)
+
+
+def corridor_command():
+    import typer
+
+    from services.cli import app
+
+    return typer.main.get_command(app)
+
+
+def parse_corridor(argv: list[str]):
+    """Parse a `corridor ...` command line with the real command (typer's click, nothing run).
+
+    Returns (subcommand path, parsed params); fails the test on an unknown subcommand, an unknown
+    option, a missing required option or a value of the wrong type.
+    """
+    assert argv and argv[0] == "corridor", f"not a corridor command: {argv}"
+    command, args, names = corridor_command(), argv[1:], []
+    while hasattr(command, "commands"):  # a group (typer may vendor click: no isinstance checks)
+        sub = command.commands.get(args[0]) if args else None
+        if sub is None:
+            pytest.fail(f"`{' '.join(argv)}`: no such subcommand; `corridor {' '.join(names)}` has {sorted(command.commands)}")
+        names.append(args.pop(0))
+        command = sub
+    try:
+        ctx = command.make_context("corridor " + " ".join(names), list(args))
+    except Exception as exc:  # click's UsageError family: NoSuchOption, MissingParameter, BadParameter
+        if not hasattr(exc, "format_message"):
+            raise
+        pytest.fail(f"`{' '.join(argv)}` is not accepted by the real CLI: {exc.format_message()}")
+    return " ".join(names), ctx.params
+
+
+def settings_env_names() -> set[str]:
+    """Environment variable names of services.settings.Settings, or skip (with the reason)."""
+    try:
+        from services.settings import Settings
+    except ImportError as exc:
+        pytest.skip(f"services.settings.Settings is not importable ({exc}); env names were checked against the documented list only")
+    prefix = Settings.model_config.get("env_prefix", "")
+    return {(prefix + (field.alias or name)).upper() for name, field in Settings.model_fields.items()}
+
+
+# ----------------------------------------------------------------------------- YAML and schemas
+
+
+def test_expected_files_exist():
+    for rel in ("Dockerfile", "Dockerfile.dockerignore", "README.md", "ray-cluster.yaml", "k8s/raycluster.yaml",
+                "k8s/pvc.yaml", "k8s/api.yaml", "k8s/rayjob-rollout.yaml", "k8s/rayjob-training.yaml"):
+        assert (DEPLOY / rel).is_file(), f"deploy/{rel} is missing"
+
+
+@pytest.mark.parametrize("path", yaml_files(), ids=lambda p: str(p.relative_to(DEPLOY)))
+def test_every_yaml_parses(path):
+    docs = load_docs(path)
+    assert docs, f"{path} holds no document"
+    for doc in docs:
+        assert isinstance(doc, dict), f"{path}: a document is a {type(doc).__name__}, not a mapping"
+        if K8S in path.parents:
+            assert {"apiVersion", "kind", "metadata"} <= doc.keys(), f"{path}: not a Kubernetes object"
+            assert doc["metadata"].get("name"), f"{path}: {doc['kind']} without metadata.name"
+
+
+def test_every_kind_is_checked():
+    kinds = {doc["kind"] for _, doc in k8s_docs()}
+    assert kinds <= BUILTIN_KINDS | RAY_KINDS, f"kinds no test checks: {sorted(kinds - BUILTIN_KINDS - RAY_KINDS)}"
+    assert {"Deployment", "Service", "PersistentVolumeClaim", "RayCluster", "RayJob"} <= kinds
+    for _, doc in k8s_docs():
+        if doc["kind"] in RAY_KINDS:
+            assert doc["apiVersion"] == "ray.io/v1", f"{doc['kind']}/{doc['metadata']['name']}: apiVersion {doc['apiVersion']!r}"
+
+
+def builtin_docs() -> list[tuple[Path, dict]]:
+    """For parametrising at collection: a file that does not parse fails test_every_yaml_parses."""
+    out = []
+    for path in sorted(K8S.rglob("*.yaml")):
+        try:
+            docs = load_docs(path)
+        except yaml.YAMLError:
+            continue
+        out += [(path, d) for d in docs if isinstance(d, dict) and d.get("kind") in BUILTIN_KINDS]
+    return out
+
+
+@pytest.mark.parametrize("item", builtin_docs(), ids=doc_id)
+def test_builtin_kinds_validate_against_kubernetes_schema(item):
+    import kubernetes_validate
+
+    _, doc = item
+    try:
+        kubernetes_validate.validate(doc, K8S_VERSION, strict=True)
+    except kubernetes_validate.ValidationError as exc:
+        pytest.fail(f"{doc_id(item)} at {'.'.join(map(str, exc.path))}: {exc.message}")
+
+
+def test_ray_pod_templates_validate_against_kubernetes_schema():
+    import kubernetes_validate
+
+    for where, spec in cluster_specs():
+        for name, group in groups(spec):
+            wrapped = {"apiVersion": "v1", "kind": "PodTemplate", "metadata": {"name": f"{name}-template"},
+                       "template": group["template"]}
+            try:
+                kubernetes_validate.validate(wrapped, K8S_VERSION, strict=True)
+            except kubernetes_validate.ValidationError as exc:
+                pytest.fail(f"{where} group {name}: pod template at {'.'.join(map(str, exc.path))}: {exc.message}")
+
+
+def test_the_validator_rejects_an_unknown_field():
+    """Strict mode is on: a misspelt field is an error (so the schema tests above can fail)."""
+    import kubernetes_validate
+
+    doc = json.loads(json.dumps(api_deployment()))
+    doc["spec"]["template"]["spec"]["containers"][0]["resource"] = {}
+    with pytest.raises(kubernetes_validate.ValidationError):
+        kubernetes_validate.validate(doc, K8S_VERSION, strict=True)
+
+
+# ----------------------------------------------------------------------------- KubeRay
+
+
+def check_cluster_spec(where: str, spec: dict) -> None:
+    assert spec.get("rayVersion"), f"{where}: rayVersion is missing"
+    head = spec.get("headGroupSpec")
+    assert isinstance(head, dict), f"{where}: headGroupSpec is missing"
+    workers = spec.get("workerGroupSpecs")
+    assert isinstance(workers, list) and workers, f"{where}: workerGroupSpecs is missing or empty"
+    names = [w.get("groupName") for w in workers]
+    assert all(names) and len(set(names)) == len(names), f"{where}: worker groups need unique groupNames, got {names}"
+    for w in workers:
+        for key in ("replicas", "minReplicas", "maxReplicas"):
+            assert isinstance(w.get(key), int), f"{where} group {w['groupName']}: {key} must be an integer"
+        assert 0 <= w["minReplicas"] <= w["replicas"] <= w["maxReplicas"], (
+            f"{where} group {w['groupName']}: need minReplicas <= replicas <= maxReplicas, got "
+            f"{w['minReplicas']}, {w['replicas']}, {w['maxReplicas']}")
+    images = set()
+    for name, group in groups(spec):
+        params = group.get("rayStartParams")
+        assert isinstance(params, dict), f"{where} group {name}: rayStartParams is missing"
+        bad = {k: v for k, v in params.items() if not isinstance(v, str)}
+        assert not bad, f"{where} group {name}: rayStartParams values must be strings (map[string]string): {bad}"
+        containers = group["template"]["spec"]["containers"]
+        ray = containers[0]  # KubeRay runs Ray in the first container
+        assert ray.get("image"), f"{where} group {name}: the Ray container has no image"
+        resources = ray.get("resources", {})
+        assert resources.get("limits") and resources.get("requests"), f"{where} group {name}: set resources.requests and .limits"
+        assert "memory" in resources["limits"], f"{where} group {name}: no memory limit"
+        assert "object-store-memory" in params, f"{where} group {name}: the object store is not capped (rayStartParams object-store-memory)"
+        store = int(params["object-store-memory"])
+        assert 75 * 2**20 <= store < quantity_bytes(resources["limits"]["memory"]) / 2, (
+            f"{where} group {name}: object-store-memory {store} must be >= 75 MiB (Ray's minimum) and under half the memory limit")
+        images |= {c["image"] for c in containers}
+    assert len(images) == 1, f"{where}: every node of one Ray cluster needs the same image (same Ray, same Python), got {sorted(images)}"
+
+
+def test_raycluster_structure():
+    cluster = ray_cluster()
+    check_cluster_spec("RayCluster/" + cluster["metadata"]["name"], cluster["spec"])
+    spec = cluster["spec"]
+    assert spec.get("enableInTreeAutoscaling") is True, "the CPU worker group should autoscale"
+    assert any(w["maxReplicas"] > w["minReplicas"] for w in spec["workerGroupSpecs"]), "no worker group can scale"
+    assert spec["headGroupSpec"]["rayStartParams"].get("num-cpus") == "0", "the head should schedule no rollout actors"
+    head = spec["headGroupSpec"]["template"]["spec"]["containers"][0]
+    ports = {p["containerPort"] for p in head.get("ports", [])}
+    assert RAY_CLIENT_PORT in ports, "the head must expose the Ray client port the API server uses"
+
+
+def test_rayjob_own_cluster_structure():
+    own = [(where, spec) for where, spec in cluster_specs() if where.startswith("RayJob/")]
+    assert own, "no RayJob brings its own rayClusterSpec"
+    for where, spec in own:
+        check_cluster_spec(where, spec)
+
+
+def test_every_pod_mounts_the_shared_claim_at_data():
+    pvc = the("PersistentVolumeClaim")
+    assert "ReadWriteMany" in pvc["spec"]["accessModes"], "datasets are written from several pods at once: ReadWriteMany"
+    for where, pod in pod_specs():
+        claims = {v["name"]: v["persistentVolumeClaim"]["claimName"] for v in pod.get("volumes", []) if "persistentVolumeClaim" in v}
+        mounts = {m["mountPath"]: m["name"] for m in pod["containers"][0].get("volumeMounts", [])}
+        assert DATA_MOUNT in mounts, f"{where}: nothing mounted at {DATA_MOUNT}"
+        assert claims.get(mounts[DATA_MOUNT]) == pvc["metadata"]["name"], (
+            f"{where}: {DATA_MOUNT} is not the claim {pvc['metadata']['name']!r}")
+
+
+def test_pods_run_as_the_image_user():
+    uid, gid = dockerfile_user()
+    for where, pod in pod_specs():
+        ctx = pod.get("securityContext", {})
+        assert ctx.get("runAsNonRoot") is True, f"{where}: securityContext.runAsNonRoot must be true"
+        assert ctx.get("runAsUser") == uid and ctx.get("runAsGroup") == gid, (
+            f"{where}: runAsUser/runAsGroup {ctx.get('runAsUser')}/{ctx.get('runAsGroup')} differ from the image's USER {uid}:{gid}")
+        for c in pod["containers"]:
+            assert c.get("securityContext", {}).get("allowPrivilegeEscalation") is False, (
+                f"{where} container {c['name']}: allowPrivilegeEscalation must be false")
+
+
+def entrypoint(job: dict) -> list[str]:
+    text = job["spec"].get("entrypoint")
+    assert text, f"RayJob/{job['metadata']['name']} has no entrypoint"
+    return shlex.split(text)
+
+
+@pytest.mark.parametrize("component,command", [("rollout", "rollout"), ("training", "train")])
+def test_rayjob_entrypoint_is_a_real_corridor_command(component, command):
+    name, params = parse_corridor(entrypoint(rayjob(component)))
+    assert name == command
+
+
+def test_parse_corridor_rejects_what_the_cli_rejects():
+    """The entrypoint check can fail: unknown subcommands, unknown options, missing required ones."""
+    with pytest.raises(pytest.fail.Exception, match="no such subcommand"):
+        parse_corridor(["corridor", "generate", "--steps", "10"])
+    with pytest.raises(pytest.fail.Exception, match="not accepted"):
+        parse_corridor(["corridor", "rollout", "--steps", "10", "--out", "/data/x", "--gpus", "1"])
+    with pytest.raises(pytest.fail.Exception, match="not accepted"):
+        parse_corridor(["corridor", "train", "--out", "/data/models/x"])  # --data is required
+
+
+def test_rollout_job_runs_on_the_raycluster():
+    job = rayjob("rollout")
+    spec = job["spec"]
+    assert "rayClusterSpec" not in spec, "the rollout job should use the long-lived RayCluster (clusterSelector)"
+    assert spec.get("clusterSelector", {}).get("ray.io/cluster") == ray_cluster()["metadata"]["name"], (
+        "clusterSelector ray.io/cluster must name the RayCluster in deploy/k8s/raycluster.yaml")
+    assert not spec.get("shutdownAfterJobFinishes"), "KubeRay does not delete a selected cluster: shutdownAfterJobFinishes false"
+    _, params = parse_corridor(entrypoint(job))
+    assert params["address"], "without --address the rollout starts an embedded Ray inside the head pod"
+    assert str(params["out"]).startswith(f"{DATA_MOUNT}/datasets/"), f"--out {params['out']} is not under /data/datasets"
+    assert params["policy"] != "random", "the example rollout plays the committed expert"
+    expert = REPO / "models" / "policies" / params["policy"]
+    assert (expert / "policy.pt").is_file() and (expert / "card.json").is_file(), (
+        f"--policy {params['policy']}: not a committed policy (the image copies models/policies)")
+
+
+def test_training_job_gets_a_gpu():
+    job = rayjob("training")
+    spec = job["spec"]
+    assert spec.get("shutdownAfterJobFinishes") is True, "the training job's own cluster should go when the job ends"
+    assert spec.get("entrypointNumGpus", 0) >= 1, "corridor train runs in the driver: reserve a GPU for the entrypoint"
+    gpu_groups = [w["groupName"] for w in spec["rayClusterSpec"]["workerGroupSpecs"]
+                  if int(w["template"]["spec"]["containers"][0]["resources"].get("limits", {}).get("nvidia.com/gpu", 0)) >= 1]
+    assert gpu_groups, "no worker group has an nvidia.com/gpu limit"
+    _, params = parse_corridor(entrypoint(job))
+    assert str(params["out"]).startswith(f"{DATA_MOUNT}/models/"), f"--out {params['out']} is not under /data/models"
+    _, rollout = parse_corridor(entrypoint(rayjob("rollout")))
+    assert params["data"] == rollout["out"], "the training example should train on the dataset the rollout example writes"
+    from training.config import preset_config
+
+    preset_config(params["preset"], variant=params["variant"], pe=params["pe"], seed=params["seed"])  # raises for bad names
+
+
+# ----------------------------------------------------------------------------- the API server
+
+
+def test_api_deployment_has_one_replica_and_recreates():
+    spec = api_deployment()["spec"]
+    assert spec["replicas"] == 1, "the scheduler fires each schedule once only with one replica"
+    assert spec.get("strategy", {}).get("type") == "Recreate", "a rolling update would run two servers side by side"
+
+
+def test_api_probes():
+    c = api_container()
+    ports = {p.get("name"): p["containerPort"] for p in c["ports"]}
+
+    def target(probe):
+        get = c[probe]["httpGet"]
+        return get["path"], ports.get(get["port"], get["port"])
+
+    assert target("livenessProbe") == ("/healthz", 8000)
+    assert target("readinessProbe") == ("/readyz", 8000)
+    if "startupProbe" in c:  # gates liveness: it asks the same question
+        assert target("startupProbe") == ("/healthz", 8000)
+
+
+def env_of(container: dict) -> dict[str, dict]:
+    return {e["name"]: e for e in container.get("env", [])}
+
+
+def test_api_env_names_are_documented_settings():
+    names = set(env_of(api_container()))
+    assert names, "the API container sets no environment"
+    assert all(n.startswith("CORRIDOR_") for n in names), f"not CORRIDOR_ settings: {sorted(n for n in names if not n.startswith('CORRIDOR_'))}"
+    assert names <= DOCUMENTED_SETTINGS, f"not server settings: {sorted(names - DOCUMENTED_SETTINGS)}"
+
+
+def test_env_names_are_settings_fields():
+    fields = settings_env_names()
+    names = set(env_of(api_container())) | {k for k in dockerfile_env() if k.startswith("CORRIDOR_")}
+    assert names <= fields, f"not fields of services.settings.Settings: {sorted(names - fields)}"
+
+
+def test_api_env_values():
+    env = env_of(api_container())
+    assert env["CORRIDOR_HOME"]["value"] == DATA_MOUNT
+    host_svc = f"{ray_cluster()['metadata']['name']}-head-svc"
+    assert env["CORRIDOR_RAY_ADDRESS"]["value"] == f"ray://{host_svc}:{RAY_CLIENT_PORT}", (
+        f"CORRIDOR_RAY_ADDRESS should be KubeRay's head Service ray://{host_svc}:{RAY_CLIENT_PORT}")
+    assert "value" not in env["CORRIDOR_TOKENS"], "tokens must not be written into the manifest"
+    ref = env["CORRIDOR_TOKENS"]["valueFrom"]["secretKeyRef"]
+    secret = the("Secret", ref["name"])
+    assert ref["key"] in secret.get("stringData", {}) | secret.get("data", {}), f"Secret {ref['name']} has no key {ref['key']!r}"
+    port = int(env["CORRIDOR_PORT"]["value"]) if "CORRIDOR_PORT" in env else 8000
+    assert port in {p["containerPort"] for p in api_container()["ports"]}
+
+
+def test_example_tokens_have_the_settings_shape():
+    secret = the("Secret")
+    tokens = json.loads(secret["stringData"]["tokens"])
+    assert isinstance(tokens, dict) and tokens
+    assert set(tokens.values()) <= {"read", "write"}
+    assert all(len(t) >= 16 for t in tokens), "tokens need at least 16 characters"
+    try:
+        from services.settings import Settings
+    except ImportError:
+        return
+    assert Settings(tokens=tokens).tokens == tokens
+
+
+def test_api_pod_hardening():
+    pod = api_deployment()["spec"]["template"]["spec"]
+    assert pod.get("enableServiceLinks") is False, "service links would inject CORRIDOR_*_PORT variables"
+    assert pod["securityContext"].get("runAsUser", 0) != 0
+
+
+def test_api_service():
+    svc = the("Service")
+    labels = api_deployment()["spec"]["template"]["metadata"]["labels"]
+    assert svc["spec"].get("type", "ClusterIP") == "ClusterIP"
+    assert svc["spec"]["selector"].items() <= labels.items(), "the Service selects no API pod"
+    (port,) = svc["spec"]["ports"]
+    assert port["port"] == 8000
+    names = {p.get("name"): p["containerPort"] for p in api_container()["ports"]}
+    assert names.get(port["targetPort"], port["targetPort"]) == 8000
+    assert svc["metadata"]["name"] != "corridor", "a Service named corridor would inject CORRIDOR_PORT=tcp://... into pods"
+
+
+def test_all_corridor_clusters_and_the_api_share_ray():
+    """The Ray client in the API pod needs the RayCluster's Ray and Python: the same image."""
+    api_image = api_container()["image"]
+    images = {c["image"] for _, g in groups(ray_cluster()["spec"]) for c in g["template"]["spec"]["containers"]}
+    assert images == {api_image}, f"API image {api_image} differs from the RayCluster's {sorted(images)}"
+
+
+# ----------------------------------------------------------------------------- cluster launcher
+
+
+def test_cluster_launcher_config():
+    (cfg,) = load_docs(LAUNCHER)
+    assert cfg.get("cluster_name")
+    assert cfg.get("provider", {}).get("type"), "provider.type is missing"
+    types = cfg.get("available_node_types")
+    assert isinstance(types, dict) and types, "available_node_types is missing"
+    assert cfg.get("head_node_type") in types, f"head_node_type {cfg.get('head_node_type')!r} is not one of {sorted(types)}"
+    for name, node in types.items():
+        assert "node_config" in node and "resources" in node, f"node type {name}: node_config and resources are required"
+        if name != cfg["head_node_type"]:
+            assert 0 <= node["min_workers"] <= node["max_workers"] <= cfg["max_workers"], f"node type {name}: worker bounds"
+    assert cfg.get("docker", {}).get("image"), "docker.image is missing"
+    for key, start in (("head_start_ray_commands", "ray start --head"), ("worker_start_ray_commands", "ray start --address")):
+        commands = " ".join(cfg.get(key, []))
+        assert start in commands, f"{key} does not run `{start}`"
+        assert re.search(r"--object-store-memory[= ]\d+", commands), f"{key}: the object store is not capped"
+    assert cfg.get("setup_commands"), "setup_commands is missing"
+    mounts = cfg.get("file_mounts")
+    assert isinstance(mounts, dict), "file_mounts is missing"
+    for remote, local in mounts.items():
+        assert (REPO / local).exists(), f"file_mounts {remote}: {local} does not exist (paths are relative to the repo root)"
+
+
+# ----------------------------------------------------------------------------- Dockerfile
+
+
+def dockerfile_instructions() -> list[tuple[str, str]]:
+    """(INSTRUCTION, arguments) with continuation lines joined and comments dropped."""
+    out, buf = [], ""
+    for line in DOCKERFILE.read_text().splitlines():
+        if line.lstrip().startswith("#") or not line.strip():
+            continue
+        if line.rstrip().endswith("\\"):
+            buf += line.rstrip()[:-1] + " "
+            continue
+        buf += line
+        instr, _, args = buf.strip().partition(" ")
+        out.append((instr.upper(), args.strip()))
+        buf = ""
+    assert not buf, "the Dockerfile ends inside a continuation line"
+    return out
+
+
+def instruction(name: str) -> list[str]:
+    return [args for instr, args in dockerfile_instructions() if instr == name]
+
+
+def dockerfile_args() -> dict[str, str | None]:
+    args = {}
+    for text in instruction("ARG"):
+        key, sep, value = text.partition("=")
+        args[key] = value.strip('"') if sep else None
+    return args
+
+
+def dockerfile_env() -> dict[str, str]:
+    env = {}
+    for text in instruction("ENV"):
+        tokens = shlex.split(text)
+        if tokens and "=" not in tokens[0]:  # legacy `ENV KEY value`
+            env[tokens[0]] = " ".join(tokens[1:])
+            continue
+        for token in tokens:
+            key, _, value = token.partition("=")
+            env[key] = value
+    return env
+
+
+def dockerfile_user() -> tuple[int, int]:
+    users = instruction("USER")
+    assert users, "the Dockerfile sets no USER (the image would run as root)"
+    user, _, group = users[-1].partition(":")
+    assert user.isdigit() and (not group or group.isdigit()), f"USER {users[-1]}: use a numeric uid:gid (runAsNonRoot checks it)"
+    assert int(user) != 0, "USER is root"
+    return int(user), int(group or user)
+
+
+def copies() -> list[tuple[list[str], str]]:
+    """(sources, absolute destination) of each COPY/ADD from the build context."""
+    out, workdir = [], "/"
+    for instr, args in dockerfile_instructions():
+        if instr == "WORKDIR":
+            workdir = str(Path(workdir) / args)
+        if instr not in ("COPY", "ADD"):
+            continue
+        tokens = json.loads(args) if args.startswith("[") else shlex.split(args)
+        if any(t.startswith("--from") for t in tokens):
+            continue
+        tokens = [t for t in tokens if not t.startswith("--")]
+        *sources, dest = tokens
+        out.append((sources, str(Path(workdir) / dest)))
+    return out
+
+
+def dockerignore_patterns() -> list[str]:
+    lines = [ln.strip() for ln in DOCKERIGNORE.read_text().splitlines()]
+    return [ln for ln in lines if ln and not ln.startswith("#")]
+
+
+def _pattern_regex(pattern: str) -> re.Pattern:
+    pattern = pattern.strip("/")
+    out, i = "", 0
+    while i < len(pattern):
+        if pattern.startswith("**/", i):
+            out, i = out + "(?:.*/)?", i + 3
+        elif pattern.startswith("**", i):
+            out, i = out + ".*", i + 2
+        elif pattern[i] == "*":
+            out, i = out + "[^/]*", i + 1
+        elif pattern[i] == "?":
+            out, i = out + "[^/]", i + 1
+        else:
+            out, i = out + re.escape(pattern[i]), i + 1
+    return re.compile(out)
+
+
+def ignored(path: str) -> bool:
+    """Docker's rule: a pattern excludes a path if it matches the path or one of its parents;
+    the last matching pattern wins, and `!pattern` re-includes."""
+    parts = Path(path).parts
+    prefixes = ["/".join(parts[: i + 1]) for i in range(len(parts))]
+    result = False
+    for pattern in dockerignore_patterns():
+        negate = pattern.startswith("!")
+        regex = _pattern_regex(pattern[1:] if negate else pattern)
+        if any(regex.fullmatch(p) for p in prefixes):
+            result = not negate
+    return result
+
+
+def test_dockerfile_copy_sources_exist_and_are_not_ignored():
+    found = copies()
+    assert found, "the Dockerfile copies nothing"
+    for sources, _ in found:
+        for source in sources:
+            matches = [p for p in REPO.glob(source)] if any(ch in source for ch in "*?[") else [REPO / source]
+            assert matches and all(m.exists() for m in matches), f"COPY {source}: not in the repository"
+            for match in matches:
+                files = [match] if match.is_file() else [f for f in match.rglob("*") if f.is_file()]
+                for f in files:
+                    rel = f.relative_to(REPO).as_posix()
+                    if "__pycache__" in f.parts or f.suffix == ".pyc":
+                        continue
+                    assert not ignored(rel), f"COPY {source}: {rel} is excluded by deploy/Dockerfile.dockerignore"
+
+
+def test_dockerfile_copies_the_project_and_the_expert():
+    sources = {s.rstrip("/") for srcs, _ in copies() for s in srcs}
+    for needed in ("pyproject.toml", "datasets", "workers", "training", "services", "models/policies"):
+        assert needed in sources, f"the image does not COPY {needed}"
+    (registry_dest,) = [dest for srcs, dest in copies() if "models/policies" in {s.rstrip("/") for s in srcs}]
+    assert dockerfile_env().get("CORRIDOR_POLICY_REGISTRY") == registry_dest.rstrip("/"), (
+        "CORRIDOR_POLICY_REGISTRY must point at where models/policies is copied (the install is not editable)")
+
+
+def test_dockerignore_excludes_local_state():
+    for path in (".git", ".git/HEAD", ".venv/bin/python", "runs/demo", "data/x.h5", "var/corridor.db", "train_dir/exp",
+                 "__pycache__/x.pyc", "workers/__pycache__/env.cpython-311.pyc"):
+        assert ignored(path), f"{path} would be sent to the build context"
+    for path in ("datasets/__init__.py", "models/policies/deadly-corridor-appo/policy.pt", "pyproject.toml"):
+        assert not ignored(path), f"{path} is excluded from the build context"
+
+
+def test_dockerfile_base_image_and_torch():
+    args = dockerfile_args()
+    first_from = next(i for i, (instr, _) in enumerate(dockerfile_instructions()) if instr == "FROM")
+    before = [a for instr, a in dockerfile_instructions()[:first_from] if instr == "ARG"]
+    assert any(a.split("=")[0] == "BASE_IMAGE" for a in before), "declare ARG BASE_IMAGE before FROM"
+    assert args.get("BASE_IMAGE"), "ARG BASE_IMAGE needs a (CPU) default"
+    assert re.search(r"\$\{?BASE_IMAGE\}?", instruction("FROM")[0]), "FROM does not use BASE_IMAGE"
+    pins = dict(line.split("==") for line in (REPO / "constraints-cpu.txt").read_text().splitlines()
+                if "==" in line and not line.startswith("#"))
+    assert args.get("TORCH_VERSION") == pins["torch"], f"TORCH_VERSION {args.get('TORCH_VERSION')} != constraints-cpu.txt's {pins['torch']}"
+    assert args.get("TORCH_INDEX_URL") == "https://download.pytorch.org/whl/cpu", "the default build takes torch's CPU wheels"
+    runs = " ".join(instruction("RUN"))
+    assert re.search(r"--index-url\s+\"?\$\{?TORCH_INDEX_URL\}?", runs) and re.search(r"torch==\$\{?TORCH_VERSION\}?", runs), (
+        "no RUN installs torch==${TORCH_VERSION} from ${TORCH_INDEX_URL}")
+
+
+def test_dockerfile_runtime_settings():
+    env = dockerfile_env()
+    assert env.get("CORRIDOR_HOST") == "0.0.0.0", "the container must listen beyond its loopback: ENV CORRIDOR_HOST=0.0.0.0"
+    assert env.get("CORRIDOR_HOME") == DATA_MOUNT
+    exposed = {p.split("/")[0] for text in instruction("EXPOSE") for p in text.split()}
+    assert str(env.get("CORRIDOR_PORT", 8000)) in exposed, f"EXPOSE {sorted(exposed)} does not include the server port"
+    dockerfile_user()
+
+
+def test_dockerfile_cmd_runs_corridor_serve():
+    def argv(text: str) -> list[str]:
+        return json.loads(text) if text.startswith("[") else shlex.split(text)
+
+    entry = instruction("ENTRYPOINT")
+    cmd = instruction("CMD")
+    assert cmd or entry, "the Dockerfile has no CMD or ENTRYPOINT"
+    command = (argv(entry[-1]) if entry else []) + (argv(cmd[-1]) if cmd else [])
+    if command[:2] in (["sh", "-c"], ["/bin/sh", "-c"]):
+        command = shlex.split(command[2])
+    assert command[:2] == ["corridor", "serve"], f"the image runs {command}, not `corridor serve`"
+    _, params = parse_corridor(command)
+    assert params.get("host") in (None, "0.0.0.0"), "the CMD pins a loopback host; leave it to CORRIDOR_HOST"
+
