@@ -6,6 +6,8 @@ BIN := $(VENV)/bin
 CONSTRAINTS ?= constraints-cpu.txt
 PIP_FLAGS := $(if $(CONSTRAINTS),-c $(CONSTRAINTS))
 DEMO_DIR ?= runs/demo
+DEMO_PORT ?= 8765
+DEMO_TOKEN ?= demo-token-not-for-production
 
 .PHONY: install test demo bench clean
 
@@ -34,7 +36,16 @@ demo: install
 	# 3. the teacher and the floor on the same episodes
 	$(BIN)/corridor eval --model $(EXPERT) --episodes 10 --workers 2 --summary
 	$(BIN)/corridor eval --model random --episodes 10 --workers 2 --summary
+	# 4. the service: register the model, start the server, play one episode through its session API
+	$(BIN)/corridor models import $(DEMO_DIR)/msat --name demo-msat --home $(DEMO_DIR)/home
+	CORRIDOR_HOME=$(DEMO_DIR)/home CORRIDOR_PORT=$(DEMO_PORT) CORRIDOR_TOKENS='{"$(DEMO_TOKEN)": "write"}' \
+	  $(BIN)/corridor serve > $(DEMO_DIR)/server.log 2>&1 & pid=$$!; \
+	  $(BIN)/corridor play --url http://127.0.0.1:$(DEMO_PORT) --token $(DEMO_TOKEN) --model demo-msat --wait 120; rc=$$?; \
+	  $(BIN)/corridor play --url http://127.0.0.1:$(DEMO_PORT) --token $(DEMO_TOKEN) --model $(EXPERT) || rc=1; \
+	  kill -TERM $$pid; wait $$pid; exit $$rc
 	@echo "demo done: dataset, run and results under $(DEMO_DIR)"
+	@echo "serve it yourself:  CORRIDOR_HOME=$(DEMO_DIR)/home $(BIN)/corridor serve    (prints a token; API docs at http://127.0.0.1:8000/docs)"
+	@echo "play an episode:    CORRIDOR_TOKEN=<token> $(BIN)/corridor play --model demo-msat"
 
 bench: install
 	$(BIN)/python benchmarks/bench_datasets.py
