@@ -52,6 +52,7 @@ bench: install
 	$(BIN)/python benchmarks/bench_rollout.py --policy $(EXPERT)
 	test -d $(DEMO_DIR)/expert || $(MAKE) demo
 	$(BIN)/python benchmarks/bench_training.py --data $(DEMO_DIR)/expert
+	$(BIN)/python benchmarks/bench_serving.py --seconds 5
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
