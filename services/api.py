@@ -389,19 +389,6 @@ def create_app(settings: Settings) -> FastAPI:
                   "registry": str(catalog.registry.root)}
         return rollout_view(store.job(jobs.submit("rollout", params)))
 
-    @app.get("/v1/rollouts", dependencies=Read, tags=["rollouts"])
-    def list_rollouts(state_: Annotated[Optional[Literal[JOB_STATES]], Query(alias="state")] = None) -> list[dict]:  # type: ignore[valid-type]
-        return [rollout_view(j) for j in store.jobs("rollout", state=state_)]
-
-    @app.get("/v1/rollouts/{job_id}", dependencies=Read, tags=["rollouts"])
-    def get_rollout(job_id: JobId) -> dict:
-        return rollout_view(store.job(job_id, "rollout"))
-
-    @app.delete("/v1/rollouts/{job_id}", dependencies=Write, tags=["rollouts"])
-    def cancel_rollout(job_id: JobId) -> dict:
-        if store.job(job_id, "rollout") is None:
-            raise HTTPException(404, "no rollout job with that id")
-        return rollout_view(jobs.cancel(job_id))
 
     # --- datasets ---------------------------------------------------------------------------------
     @app.get("/v1/datasets", dependencies=Read, tags=["datasets"])
@@ -449,23 +436,7 @@ def create_app(settings: Settings) -> FastAPI:
         admit()
         params = {"request": {**req.model_dump(), "name": name}, **req.model_dump(), "name": name, "data": str(data),
                   "out": str(catalog.models_dir / name)}
-        return job_view(store.job(jobs.submit("training", params)), "training")
-
-    @app.get("/v1/trainings", dependencies=Read, tags=["trainings"])
-    def list_trainings() -> list[dict]:
-        return [job_view(j, "training") for j in store.jobs("training")]
-
-    @app.get("/v1/trainings/{job_id}", dependencies=Read, tags=["trainings"])
-    def get_training(job_id: JobId) -> dict:
-        view = job_view(store.job(job_id, "training"), "training")
-        view["model"] = view["request"]["name"] if view["state"] == "succeeded" else None
-        return view
-
-    @app.delete("/v1/trainings/{job_id}", dependencies=Write, tags=["trainings"])
-    def cancel_training(job_id: JobId) -> dict:
-        if store.job(job_id, "training") is None:
-            raise HTTPException(404, "no training job with that id")
-        return job_view(jobs.cancel(job_id), "training")
+        return training_view(store.job(jobs.submit("training", params)))
 
     # --- models -----------------------------------------------------------------------------------
     @app.get("/v1/models", dependencies=Read, tags=["models"])
@@ -502,25 +473,40 @@ def create_app(settings: Settings) -> FastAPI:
         view["model"] = view["request"]["model"]
         return view
 
+    def training_view(job: dict | None) -> dict:
+        view = job_view(job, "training")
+        view["model"] = view["request"]["name"] if view["state"] == "succeeded" else None
+        return view
+
+    StateFilter = Annotated[Optional[Literal[JOB_STATES]], Query(alias="state", description="only jobs in this state")]  # type: ignore[valid-type]
+
+    def job_routes(kind: str, collection: str, view) -> None:
+        """GET the list, GET one, DELETE (cancel) one: the same for every kind of job."""
+
+        @app.get(f"/v1/{collection}", dependencies=Read, tags=[collection], name=f"list_{collection}")
+        def list_jobs(state_: StateFilter = None) -> list[dict]:
+            return [view(j) for j in store.jobs(kind, state=state_)]
+
+        @app.get(f"/v1/{collection}/{{job_id}}", dependencies=Read, tags=[collection], name=f"get_{kind}")
+        def get_job(job_id: JobId) -> dict:
+            return view(store.job(job_id, kind))
+
+        @app.delete(f"/v1/{collection}/{{job_id}}", dependencies=Write, tags=[collection], name=f"cancel_{kind}")
+        def cancel_job(job_id: JobId) -> dict:
+            """Cancel: a rollout commits its whole episodes, a training keeps a checkpoint, an evaluation is stopped."""
+            view(store.job(job_id, kind))  # 404 if there is none
+            return view(jobs.cancel(job_id))
+
+    job_routes("rollout", "rollouts", rollout_view)
+    job_routes("training", "trainings", training_view)
+    job_routes("evaluation", "evaluations", _evaluation_view)
+
     @app.post("/v1/evaluations", status_code=202, dependencies=Write, tags=["evaluations"])
     def create_evaluation(req: EvaluationRequest) -> dict:
         params = _evaluation_params(req)
         admit()
         return _evaluation_view(store.job(jobs.submit("evaluation", params)))
 
-    @app.get("/v1/evaluations", dependencies=Read, tags=["evaluations"])
-    def list_evaluations() -> list[dict]:
-        return [_evaluation_view(j) for j in store.jobs("evaluation")]
-
-    @app.get("/v1/evaluations/{job_id}", dependencies=Read, tags=["evaluations"])
-    def get_evaluation(job_id: JobId) -> dict:
-        return _evaluation_view(store.job(job_id, "evaluation"))
-
-    @app.delete("/v1/evaluations/{job_id}", dependencies=Write, tags=["evaluations"])
-    def cancel_evaluation(job_id: JobId) -> dict:
-        if store.job(job_id, "evaluation") is None:
-            raise HTTPException(404, "no evaluation job with that id")
-        return _evaluation_view(jobs.cancel(job_id))
 
     # --- schedules --------------------------------------------------------------------------------
     def schedule_view(schedule: dict | None) -> dict:
