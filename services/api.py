@@ -215,25 +215,10 @@ def create_app(settings: Settings) -> FastAPI:
         if settings.torch_threads:
             torch.set_num_threads(settings.torch_threads)
         store = app.state.store
-        from datasets import DatasetError
-        from datasets.writer import DatasetWriter
-
         for job in store.mark_interrupted():
             log.warning("job %s (%s) of a previous server run marked interrupted", job["id"], job["kind"])
         for job in store.jobs("rollout", state="interrupted", limit=10_000):
-            out = Path_(job["params"]["out"])
-            if "recovered_shards" in (job["progress"] or {}):
-                continue
-            if (out / "manifest.json").is_file():  # its writers died with that server
-                try:
-                    writer, adopted = DatasetWriter.recover(out)
-                    shards = writer.manifest.shards
-                    store.update_job(job["id"], progress={**(job["progress"] or {}), "steps": sum(e.steps for e in shards),
-                                                          "episodes": sum(e.episodes for e in shards), "shards": len(shards),
-                                                          "recovered_shards": len(adopted)})
-                    log.warning("dataset %s: %d closed shard(s) committed after the crash", out.name, len(adopted))
-                except DatasetError as exc:
-                    log.error("dataset %s could not be recovered: %s", out.name, exc)
+            recover_dataset(job)  # its writers died with that server
         previous = signal.getsignal(signal.SIGTERM)  # ray.init replaces it with sys.exit; uvicorn's shuts down gracefully
         state["ray_started"] = ensure_ray(settings.ray_address)
         if previous is not None:
@@ -262,7 +247,29 @@ def create_app(settings: Settings) -> FastAPI:
     def actor_options(kind: str, params: dict) -> dict:
         return {"num_gpus": params.get("num_gpus", 0)} if kind == "training" else {}
 
+    def recover_dataset(job: dict) -> None:
+        """A rollout whose coordinator is gone: commit its closed shards, drop half-written ones."""
+        from datasets import DatasetError
+        from datasets.writer import DatasetWriter
+
+        out = Path_(job["params"]["out"])
+        if "recovered_shards" in (job["progress"] or {}) or not (out / "manifest.json").is_file():
+            return
+        try:
+            writer, adopted = DatasetWriter.recover(out)
+        except DatasetError as exc:
+            log.error("dataset %s could not be recovered: %s", out.name, exc)
+            return
+        shards = writer.manifest.shards
+        store.update_job(job["id"], progress={**(job["progress"] or {}), "steps": sum(e.steps for e in shards),
+                                              "episodes": sum(e.episodes for e in shards), "shards": len(shards),
+                                              "recovered_shards": len(adopted)})
+        log.warning("dataset %s: recovered, %d closed shard(s) committed", out.name, len(adopted))
+
     def on_finished(job: dict, result: dict) -> None:
+        if job["kind"] == "rollout" and job["state"] == "failed" and "process died" in (job["error"] or ""):
+            time.sleep(1.0)  # Ray takes the dead coordinator's worker actors down with it
+            recover_dataset(job)
         if job["kind"] == "training" and job["state"] == "succeeded":
             import json
 

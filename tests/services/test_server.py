@@ -300,3 +300,30 @@ def test_restart_keeps_jobs_and_schedules_and_marks_the_running_job_interrupted(
             assert ds.num_steps == job["steps"] > 0
     finally:
         srv.kill()
+
+
+def test_a_killed_job_process_fails_that_job_only(api, server):
+    import os
+
+    import psutil
+
+    r = api.post("/v1/rollouts", json={"dataset": "doomed", "policy": "random", "steps": 200_000, "workers": 0,
+                                       "envs_per_worker": 2, "shard_steps": 64})
+    job_id = r.json()["id"]
+    wait_for(api, f"/v1/rollouts/{job_id}", done=lambda b: b["steps"] > 0, timeout=120)
+    server_proc = psutil.Process(server.proc.pid)
+    actors = [p for p in server_proc.children(recursive=True) if "JobActor" in " ".join(p.cmdline())]
+    assert len(actors) == 1, [p.cmdline() for p in server_proc.children(recursive=True)]
+    os.kill(actors[0].pid, 9)
+    job = wait_for(api, f"/v1/rollouts/{job_id}", timeout=60)
+    assert job["state"] == "failed" and "process died" in job["error"]
+    from datasets import TrajectoryDataset, verify_dataset
+
+    path = server.home / "datasets" / "doomed"  # what was committed (or closed) stays, half-written shards go
+    job = wait_for(api, f"/v1/rollouts/{job_id}", done=lambda b: "recovered_shards" in (b["progress"] or {}), timeout=30)
+    assert verify_dataset(path).ok
+    with TrajectoryDataset.open(path) as ds:
+        assert ds.num_steps == job["progress"]["steps"] > 0
+    assert api.get("/readyz").status_code == 200  # the server is still there and takes the next job
+    again = api.post("/v1/evaluations", json={"model": "random", "episodes": 1}).json()
+    assert wait_for(api, f"/v1/evaluations/{again['id']}")["state"] == "succeeded"
