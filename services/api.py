@@ -16,6 +16,7 @@ import contextlib
 import logging
 import secrets
 import signal
+import threading
 import time
 from pathlib import Path as Path_
 from typing import Annotated, Any, Literal, Optional, Union
@@ -41,7 +42,8 @@ Name = Annotated[str, Field(pattern=NAME_PATTERN, max_length=64, description="1-
 Variant = Literal["baseline", "mat", "msat"]
 PE = Literal["standard", "none", "action-fourier"]
 Preset = Literal["tiny", "cpu", "thesis"]
-Target = Union[float, Literal["auto"]]
+Finite = Annotated[float, Field(ge=-1e4, le=1e4, allow_inf_nan=False)]
+Target = Union[Finite, Literal["auto"]]
 Seed = Annotated[int, Field(ge=0, le=2**31 - 1)]
 
 
@@ -108,14 +110,15 @@ class SessionRequest(Strict):
 
 class StepRequest(Strict):
     frame: str = Field(description=f"base64 of {FRAME_BYTES} bytes: uint8 {'x'.join(map(str, OBS_SHAPE))} CHW")
-    reward: float = Field(0.0, description="scaled reward of the previous action (ignored on the first step)", allow_inf_nan=False)
+    reward: float = Field(0.0, description="scaled reward of the previous action (ignored on the first step)", allow_inf_nan=False,
+                          ge=-1e4, le=1e4)
 
 
 class ActRequest(Strict):
     model: Name
     frames: list[str] = Field(min_length=1, max_length=200, description="base64 frames, oldest first")
     actions: list[list[int]] = Field(default_factory=list, description="the actions taken after each frame but the last")
-    rewards: list[float] = Field(default_factory=list, description="the reward of each of those actions")
+    rewards: list[Finite] = Field(default_factory=list, description="the reward of each of those actions")
     target_rtg: Target = "auto"
     timestep: int = Field(0, ge=0, le=100_000, description="episode step of the first frame")
     greedy: bool = True
@@ -177,7 +180,7 @@ class _Guard:
             if message["type"] == "http.request":
                 seen["n"] += len(message.get("body", b""))
                 if seen["n"] > self.max_body:
-                    raise _BodyTooLarge()
+                    raise _BodyTooLarge(self.max_body)
             return message
 
         async def tracking_send(message):
@@ -199,8 +202,11 @@ class _Guard:
         self.metrics.latency.labels(scope["method"], path, str(code)).observe(time.perf_counter() - start)
 
 
-class _BodyTooLarge(Exception):
-    pass
+class _BodyTooLarge(HTTPException):
+    """Raised while a body is read; an HTTPException, so FastAPI's body parsing passes it on as 413."""
+
+    def __init__(self, limit: int):
+        super().__init__(413, f"request body larger than {limit} bytes (settings: max_body_bytes)")
 
 
 def create_app(settings: Settings) -> FastAPI:
@@ -245,7 +251,20 @@ def create_app(settings: Settings) -> FastAPI:
     catalog = Catalog(settings.home, settings.policy_registry)
 
     def actor_options(kind: str, params: dict) -> dict:
-        return {"num_gpus": params.get("num_gpus", 0)} if kind == "training" else {}
+        return {"num_gpus": settings.training_gpus} if kind == "training" and settings.training_gpus else {}
+
+    def on_success(job: dict, result: dict) -> None:
+        if job["kind"] == "training":  # the model is listed before its job says succeeded
+            import json
+
+            run_dir = catalog.models_dir / job["params"]["name"]
+            data = json.loads((run_dir / "data.json").read_text())
+            req = job["params"]["request"]
+            catalog.register_dt(job["params"]["name"], {
+                "kind": "decision-transformer", "variant": req["variant"], "pe": req["pe"], "preset": req["preset"],
+                "seed": req["seed"], "dataset": req["dataset"], "data": {"episodes": data["episodes"], "steps": data["steps"],
+                                                                          "return": data["return"]},
+                "metrics": result.get("metrics"), "config": result.get("config"), "job": job["id"]})
 
     def recover_dataset(job: dict) -> None:
         """A rollout whose coordinator is gone: commit its closed shards, drop half-written ones."""
@@ -270,20 +289,9 @@ def create_app(settings: Settings) -> FastAPI:
         if job["kind"] == "rollout" and job["state"] == "failed" and "process died" in (job["error"] or ""):
             time.sleep(1.0)  # Ray takes the dead coordinator's worker actors down with it
             recover_dataset(job)
-        if job["kind"] == "training" and job["state"] == "succeeded":
-            import json
-
-            run_dir = catalog.models_dir / job["params"]["name"]
-            data = json.loads((run_dir / "data.json").read_text())
-            req = job["params"]["request"]
-            catalog.register_dt(job["params"]["name"], {
-                "kind": "decision-transformer", "variant": req["variant"], "pe": req["pe"], "preset": req["preset"],
-                "seed": req["seed"], "dataset": req["dataset"], "data": {"episodes": data["episodes"], "steps": data["steps"],
-                                                                          "return": data["return"]},
-                "metrics": result.get("metrics"), "config": result.get("config"), "job": job["id"]})
 
     jobs = JobManager(store, max_running=settings.max_running_jobs, poll_s=settings.job_poll_s,
-                      actor_options=actor_options, on_finished=on_finished)
+                      actor_options=actor_options, on_finished=on_finished, on_success=on_success)
     sessions = Sessions(catalog, store, ttl_s=settings.session_ttl_s, max_sessions=settings.max_sessions)
 
     def fire(schedule: dict, slot: float):
@@ -291,6 +299,8 @@ def create_app(settings: Settings) -> FastAPI:
         model = spec.get("model") or catalog.latest(spec["latest_variant"])
         if model is None:
             return None, None, f"skipped: no trained {spec['latest_variant']} model yet"
+        if store.count_active() >= settings.max_running_jobs + settings.max_queued_jobs:
+            return None, model, "skipped: the job queue was full"
         params = _evaluation_params(EvaluationRequest(model=model, episodes=spec["episodes"], target_rtg=spec["target_rtg"],
                                                       seed=spec["seed"]))
         return jobs.submit("evaluation", params, schedule_id=schedule["id"]), model, None
@@ -334,6 +344,11 @@ def create_app(settings: Settings) -> FastAPI:
     async def _validation_error(request: Request, exc: RequestValidationError):
         detail = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in exc.errors()]
         return JSONResponse({"detail": detail}, status_code=422)
+
+    submitting = threading.Lock()  # a name check and the submit that reserves the name happen together
+
+    def active_names(kind: str, key: str) -> set[str]:
+        return {j["params"]["request"][key] for j in store.jobs(kind, limit=10_000) if j["state"] in ("queued", "running")}
 
     def admit() -> None:
         if store.count_active() >= settings.max_running_jobs + settings.max_queued_jobs:
@@ -388,13 +403,14 @@ def create_app(settings: Settings) -> FastAPI:
         if req.policy != "random" and req.policy not in catalog.registry.names():
             raise _error(422, "policy", f"unknown policy {req.policy!r}; choose one of {', '.join(catalog.registry.names() + ['random'])}")
         out = catalog.dataset_path(req.dataset, exists=False)
-        if out.exists() or any(j["params"]["request"]["dataset"] == req.dataset for j in store.jobs("rollout", limit=1000)
-                               if j["state"] in ("queued", "running")):
-            raise _error(409, "dataset", f"dataset {req.dataset!r} already exists; choose another name")
-        admit()
         params = {"request": req.model_dump(), **req.model_dump(), "out": str(out), "ray_address": settings.ray_address,
                   "registry": str(catalog.registry.root)}
-        return rollout_view(store.job(jobs.submit("rollout", params)))
+        with submitting:
+            if out.exists() or req.dataset in active_names("rollout", "dataset"):
+                raise _error(409, "dataset", f"dataset {req.dataset!r} already exists; choose another name")
+            admit()
+            job_id = jobs.submit("rollout", params)
+        return rollout_view(store.job(job_id))
 
 
     # --- datasets ---------------------------------------------------------------------------------
@@ -435,15 +451,17 @@ def create_app(settings: Settings) -> FastAPI:
         try:
             _check_override_types(req.overrides, config_to_json(preset_config(req.preset, variant=req.variant, pe=req.pe)))
             preset_config(req.preset, variant=req.variant, pe=req.pe, seed=req.seed, **req.overrides)
-        except (ValueError, TypeError) as exc:
+        except (ValueError, TypeError, ArithmeticError) as exc:
             raise _error(422, "overrides", str(exc)) from None
         name = req.name or f"{req.variant}-{req.pe}-{secrets.token_hex(3)}"
-        if (catalog.models_dir / name).exists() or name in catalog.model_names():
-            raise _error(409, "name", f"model {name!r} already exists; choose another name")
-        admit()
         params = {"request": {**req.model_dump(), "name": name}, **req.model_dump(), "name": name, "data": str(data),
                   "out": str(catalog.models_dir / name)}
-        return training_view(store.job(jobs.submit("training", params)))
+        with submitting:
+            if (catalog.models_dir / name).exists() or name in catalog.model_names() or name in active_names("training", "name"):
+                raise _error(409, "name", f"model {name!r} already exists; choose another name")
+            admit()
+            job_id = jobs.submit("training", params)
+        return training_view(store.job(job_id))
 
     # --- models -----------------------------------------------------------------------------------
     @app.get("/v1/models", dependencies=Read, tags=["models"])
@@ -588,7 +606,7 @@ def create_app(settings: Settings) -> FastAPI:
     @app.post("/v1/sessions/{session_id}/step", dependencies=Read, tags=["inference"], openapi_extra=step_body)
     async def session_step(session_id: JobId, request: Request,
                            reward: Annotated[float, Query(description="reward of the previous action (raw frames only)",
-                                                          allow_inf_nan=False)] = 0.0) -> dict:
+                                                          allow_inf_nan=False, ge=-1e4, le=1e4)] = 0.0) -> dict:
         """One frame in (raw 27,648 bytes as application/octet-stream, or base64 JSON), the action out."""
         body = await request.body()
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()

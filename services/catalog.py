@@ -14,13 +14,13 @@ from pathlib import Path
 
 from services.policies import PolicySource
 
-NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"
-NAME_RE = re.compile(NAME_PATTERN)
+NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"  # (the API's pydantic patterns; Python checks use fullmatch)
+NAME_RE = re.compile(r"[a-z0-9][a-z0-9_-]{0,63}")
 MODEL_CARD = "card.json"
 
 
 def check_name(kind: str, name: str) -> str:
-    if not isinstance(name, str) or not NAME_RE.match(name):
+    if not isinstance(name, str) or not NAME_RE.fullmatch(name):
         raise ValueError(f"invalid {kind} name {name!r}: 1-64 lower-case letters, digits, '_' or '-', starting with a letter or digit")
     return name
 
@@ -39,7 +39,7 @@ class Catalog:
 
     # --- datasets -------------------------------------------------------------------------------
     def dataset_names(self) -> list[str]:
-        return sorted(p.name for p in self.datasets_dir.iterdir() if NAME_RE.match(p.name) and (p / "manifest.json").is_file())
+        return sorted(p.name for p in self.datasets_dir.iterdir() if NAME_RE.fullmatch(p.name) and (p / "manifest.json").is_file())
 
     def dataset_path(self, name: str, *, exists: bool = True) -> Path:
         path = self.datasets_dir / check_name("dataset", name)
@@ -58,7 +58,7 @@ class Catalog:
 
     # --- models ---------------------------------------------------------------------------------
     def dt_names(self) -> list[str]:
-        return sorted(p.name for p in self.models_dir.iterdir() if NAME_RE.match(p.name) and (p / MODEL_CARD).is_file())
+        return sorted(p.name for p in self.models_dir.iterdir() if NAME_RE.fullmatch(p.name) and (p / MODEL_CARD).is_file())
 
     def dt_card(self, name: str) -> dict:
         return json.loads((self.models_dir / name / MODEL_CARD).read_text())

@@ -431,16 +431,23 @@ def models_import(
         _fail(str(exc), 2)
     catalog = Catalog(home if home is not None else Settings().home)
     dest = catalog.models_dir / name
-    if dest.exists():
-        _fail(f"model {name!r} already exists in {catalog.models_dir}", 2)
-    dest.mkdir(parents=True)
+    if dest.exists() or name in catalog.model_names():
+        _fail(f"model {name!r} already exists (models: {', '.join(catalog.model_names())})", 2)
+    try:
+        card = {"kind": "decision-transformer", "variant": cfg.model.variant, "pe": cfg.model.pe, "seed": cfg.seed,
+                "dataset": data["path"], "data": {k: data[k] for k in ("episodes", "steps", "return")},
+                "metrics": json.loads((run / "metrics.json").read_text()) if (run / "metrics.json").is_file() else None,
+                "imported_from": str(run)}
+    except KeyError as exc:
+        _fail(f"{run / 'data.json'} lacks {exc}: not a run written by `corridor train`", 2)
+    staging = catalog.models_dir / f".{name}.importing"  # not a model name: renamed into place when complete
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir()
     for f in ("model.pt", "data.json", "metrics.json"):
         if (run / f).is_file():
-            shutil.copy(run / f, dest / f)
-    metrics = json.loads((run / "metrics.json").read_text()) if (run / "metrics.json").is_file() else None
-    catalog.register_dt(name, {"kind": "decision-transformer", "variant": cfg.model.variant, "pe": cfg.model.pe,
-                               "seed": cfg.seed, "dataset": data["path"], "data": {k: data[k] for k in ("episodes", "steps", "return")},
-                               "metrics": metrics, "imported_from": str(run)})
+            shutil.copy(run / f, staging / f)
+    staging.rename(dest)
+    catalog.register_dt(name, card)
     typer.echo(f"model {name} ({cfg.model.variant}/{cfg.model.pe}) -> {dest}")
 
 
@@ -478,7 +485,7 @@ def play(
         for k in range(episodes):
             r = client.post("/v1/sessions", json={"model": model, "target_rtg": "auto" if target_rtg == "auto" else float(target_rtg)})
             if r.status_code != 201:
-                _fail(f"{r.status_code}: {r.json().get('detail')}")
+                _fail(f"{r.status_code}: {r.text[:500]}")
             sid = r.json()["id"]
             obs, _ = env.reset(seed=seed + k)
             total, reward, steps, done, info = 0.0, 0.0, 0, False, {}
@@ -487,7 +494,8 @@ def play(
                 step = client.post(f"/v1/sessions/{sid}/step", params={"reward": reward}, content=obs.tobytes(),
                                    headers={"content-type": "application/octet-stream"})
                 if step.status_code != 200:
-                    _fail(f"step {steps}: {step.status_code}: {step.json().get('detail')}")
+                    client.delete(f"/v1/sessions/{sid}")
+                    _fail(f"step {steps}: {step.status_code}: {step.text[:500]}")
                 obs, reward, term, trunc, info = env.step(step.json()["sub_actions"])
                 total += reward
                 steps += 1

@@ -109,12 +109,13 @@ class _Running:
 
 class JobManager:
     def __init__(self, store: Store, *, max_running: int, poll_s: float, actor_options: Callable[[str, dict], dict] | None = None,
-                 on_finished: Callable[[dict, dict], None] | None = None):
+                 on_finished: Callable[[dict, dict], None] | None = None, on_success: Callable[[dict, dict], None] | None = None):
         self.store = store
         self.max_running = max_running
         self.poll_s = poll_s
         self.actor_options = actor_options or (lambda kind, params: {})
         self.on_finished = on_finished
+        self.on_success = on_success  # runs before a job is marked succeeded (a training registers its model)
         self._running: dict[str, _Running] = {}
         self._lock = threading.Lock()
         self._wake = threading.Event()
@@ -220,7 +221,10 @@ class JobManager:
     def _finish(self, job_id: str, running: _Running, progress: dict | None) -> None:
         try:
             result = ray.get(running.result_ref)
-            cancelled = running.cancelled or bool(result.get("cancelled") or result.get("stopped"))
+            # a result came back: it says itself whether it was stopped (a cancel that lost the race changes nothing)
+            cancelled = bool(result.get("cancelled") or result.get("stopped"))
+            if not cancelled and self.on_success is not None:
+                self.on_success(self.store.job(job_id), result)
             self.store.finish_job(job_id, "cancelled" if cancelled else "succeeded", result=result, progress=progress)
         except ray.exceptions.RayActorError as exc:
             if running.cancelled:
@@ -231,6 +235,9 @@ class JobManager:
             cause = exc.cause if getattr(exc, "cause", None) is not None else exc
             self.store.finish_job(job_id, "failed", error=f"{type(cause).__name__}: {cause}", progress=progress)
             log.warning("job %s failed: %s", job_id, "".join(traceback.format_exception_only(type(cause), cause)).strip())
+        except Exception as exc:  # noqa: BLE001 - any other Ray or registration error still ends the job
+            self.store.finish_job(job_id, "failed", error=f"{type(exc).__name__}: {_first_line(exc)}", progress=progress)
+            log.exception("job %s", job_id)
         finally:
             with self._lock:
                 self._running.pop(job_id, None)

@@ -15,6 +15,7 @@ import math
 import time
 from typing import Callable
 
+from apscheduler.jobstores.base import JobLookupError
 from apscheduler.schedulers.background import BackgroundScheduler
 from apscheduler.triggers.cron import CronTrigger
 from apscheduler.triggers.interval import IntervalTrigger
@@ -80,8 +81,10 @@ class Scheduler:
 
     def remove(self, schedule_id: str) -> bool:
         removed = self.store.delete_schedule(schedule_id)
-        if self._aps.get_job(schedule_id) is not None:
+        try:
             self._aps.remove_job(schedule_id)
+        except JobLookupError:  # another request removed it first
+            pass
         return removed
 
     def next_run(self, schedule_id: str) -> float | None:

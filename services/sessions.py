@@ -105,13 +105,13 @@ class Sessions:
 
     def open(self, name: str, *, target_rtg: float | None, greedy: bool, seed: int) -> Session:
         self.expire()
-        if len(self._sessions) >= self.max_sessions:
-            raise SessionError(429, f"{len(self._sessions)} sessions are open (the limit is {self.max_sessions}); end one first")
         policy, target = self.build_policy(name, target_rtg=target_rtg, greedy=greedy, seed=seed)
         policy.reset(0)
         now = time.time()
         session = Session(uuid.uuid4().hex[:16], name, policy, target, now, now)
         with self._lock:
+            if len(self._sessions) >= self.max_sessions:
+                raise SessionError(429, f"{len(self._sessions)} sessions are open (the limit is {self.max_sessions}); end one first")
             self._sessions[session.id] = session
         self.store.add_session(session.id, name, target)
         return session

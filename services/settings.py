@@ -45,6 +45,8 @@ class Settings(BaseSettings):
     max_rollout_steps: int = Field(2_000_000, ge=1)
     max_rollout_workers: int = Field(16, ge=1)
     max_eval_episodes: int = Field(1000, ge=1)
+    training_gpus: float = Field(0, ge=0)
+    """GPUs a training job's actor asks Ray for (0: CPU; with a GPU there, device 'auto' uses it)"""
     eval_workers: int = Field(1, ge=1)
     """processes one evaluation job plays its episodes in"""
     min_schedule_interval_s: float = Field(1.0, gt=0)

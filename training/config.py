@@ -43,11 +43,11 @@ class ModelConfig:
             raise ValueError(f"unknown position encoding {self.pe!r}; choose one of {', '.join(PE_MODES)}")
         if self.pe == "action-fourier" and self.variant == "baseline":
             raise ValueError("pe 'action-fourier' needs several action tokens per step: use variant mat or msat")
-        if self.d_model % self.n_head:
-            raise ValueError(f"d_model {self.d_model} is not divisible by n_head {self.n_head}")
         for name in ("n_layer", "n_head", "d_model", "context_len", "max_timestep"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.d_model % self.n_head:
+            raise ValueError(f"d_model {self.d_model} is not divisible by n_head {self.n_head}")
 
     @property
     def action_tokens(self) -> int:

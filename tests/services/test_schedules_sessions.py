@@ -52,7 +52,7 @@ def test_idle_sessions_expire_and_say_so(tmp_path, policy_registry):
     from services.sessions import SessionError, Sessions
 
     store = Store(tmp_path / "s.db")
-    sessions = Sessions(Catalog(tmp_path / "home", policy_registry), store, ttl_s=0.2, max_sessions=2)
+    sessions = Sessions(Catalog(tmp_path / "home", policy_registry), store, ttl_s=2.0, max_sessions=2)
     frame = np.zeros((3, 72, 128), np.uint8)
     s1 = sessions.open("tiny-expert", target_rtg=None, greedy=True, seed=0)
     s2 = sessions.open("random", target_rtg=None, greedy=False, seed=0)
@@ -60,8 +60,9 @@ def test_idle_sessions_expire_and_say_so(tmp_path, policy_registry):
     with pytest.raises(SessionError) as full:
         sessions.open("random", target_rtg=None, greedy=False, seed=0)
     assert full.value.status == 429
-    time.sleep(0.3)
+    time.sleep(1.2)
     sessions.step(s2.id, frame, 0.0)  # s2 is used, s1 is idle
+    time.sleep(1.2)
     assert sessions.expire() == 1 and len(sessions) == 1
     with pytest.raises(SessionError) as gone:
         sessions.step(s1.id, frame, 0.0)

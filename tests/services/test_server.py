@@ -131,8 +131,9 @@ def test_schedule_fires_once_per_slot_and_records_results(api, model):
     assert api.delete(f"/v1/schedules/{sid}").status_code == 204
     runs = [run for run in body["runs"] if run["state"] == "succeeded"]
     assert all(run["model"] == "tiny-msat" and run["result"]["episodes"] == 1 for run in runs)
-    slots = [run["slot"] for run in body["runs"]]
-    assert len(slots) == len(set(slots))  # one firing per slot
+    fired_jobs = sorted(run["job_id"] for run in body["runs"] if run["job_id"])
+    scheduled = sorted(j["id"] for j in api.get("/v1/evaluations", params={"state": "succeeded"}).json() if j["schedule_id"] == sid)
+    assert set(scheduled) <= set(fired_jobs) and len(fired_jobs) == len(set(fired_jobs))  # one evaluation per firing
     n = len(api.get("/v1/evaluations").json())
     time.sleep(4.5)
     assert len(api.get("/v1/evaluations").json()) == n and api.get(f"/v1/schedules/{sid}").status_code == 404
@@ -241,6 +242,17 @@ def test_bad_input_names_the_field_and_the_choices(api):
     assert "exactly one of model and latest_variant" in detail(api.post("/v1/schedules", json={"interval_s": 5}))
     r = api.post("/v1/evaluations", content=b"{" + b" " * (5 * 1024 * 1024) + b"}", headers={"content-type": "application/json"})
     assert r.status_code == 413 and "max_body_bytes" in r.text
+
+    def chunked():  # no content-length: the limit applies while the body is read
+        for _ in range(6):
+            yield b" " * (1024 * 1024)
+
+    r = api.post("/v1/evaluations", content=chunked(), headers={"content-type": "application/json"})
+    assert r.status_code == 413 and "max_body_bytes" in r.text
+    assert "n_head must be >= 1" in detail(api.post("/v1/trainings", json={"dataset": "walk", "overrides": {"n_head": 0}}))
+    for bad in ("NaN", "Infinity", "1e39"):  # JSON extensions Python accepts; never a 5xx
+        r = api.post("/v1/sessions", content=f'{{"model": "random", "target_rtg": {bad}}}', headers={"content-type": "application/json"})
+        assert r.status_code == 422 and "target_rtg" in r.text, (bad, r.status_code, r.text)
     assert api.post("/v1/rollouts", content=b"not json", headers={"content-type": "application/json"}).status_code == 422
     assert api.get("/v1/rollouts/not-an-id").status_code == 422 and api.get("/v1/rollouts/0123456789abcdef").status_code == 404
 
