@@ -55,16 +55,8 @@ def tiny_run(tmp: Path) -> Path:
 
 def install_model(home: Path, run_dir: Path, name: str) -> dict:
     from services.catalog import Catalog
-    from training.train import load_model
 
-    dest = home / "models" / name
-    dest.mkdir(parents=True)
-    for f in ("model.pt", "data.json"):
-        shutil.copy(run_dir / f, dest / f)
-    _, cfg = load_model(dest / "model.pt")
-    data = json.loads((dest / "data.json").read_text())
-    Catalog(home).register_dt(name, {"kind": "decision-transformer", "variant": cfg.model.variant, "pe": cfg.model.pe,
-                                     "data": {"return": data["return"]}, "dataset": "bench"})
+    cfg = Catalog(home).import_run(run_dir, name)
     return {"variant": cfg.model.variant, "pe": cfg.model.pe, "context_len": cfg.model.context_len, "n_layer": cfg.model.n_layer,
             "d_model": cfg.model.d_model}
 
@@ -187,7 +179,7 @@ def main() -> None:
                 act_times.append(time.perf_counter() - t0)
         p50, p99 = percentiles(act_times)
         rows.append((f"stateless /v1/act, {K} base64 frames", p50, p99, len(act_times) / sum(act_times), p50 / lp50))
-        print(f"\n| path | p50 ms | p99 ms | steps/s | p50 / in-process p50 |\n|---|---|---|---|---|")
+        print("\n| path | p50 ms | p99 ms | steps/s | p50 / in-process p50 |\n|---|---|---|---|---|")
         for name, p50, p99, rate, ratio in rows:
             print(f"| {name} | {p50:.2f} | {p99:.2f} | {rate:.0f} | {ratio:.2f} |")
     finally:

@@ -19,22 +19,22 @@ import signal
 import threading
 import time
 from pathlib import Path as Path_
-from typing import Annotated, Any, Literal, Optional, Union
+from typing import Annotated, Any, Callable, Literal, Optional, Union
 
 import numpy as np
-from fastapi import Body, Depends, FastAPI, HTTPException, Path, Query, Request, Response
+from fastapi import Depends, FastAPI, HTTPException, Path, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from datasets.schema import ACTION_NVEC, OBS_SHAPE
-from services.catalog import NAME_PATTERN, Catalog, check_name
+from services.catalog import NAME_PATTERN, Catalog
 from services.jobs import JobManager
 from services.schedules import Scheduler, parse_cron
 from services.sessions import FRAME_BYTES, SessionError, Sessions, action_json, decode_frame
 from services.settings import Settings
-from services.store import JOB_STATES, Store
+from services.store import ACTIVE, JOB_STATES, Store
 
 log = logging.getLogger(__name__)
 
@@ -168,9 +168,8 @@ class _Guard:
         start = time.perf_counter()
         status = {"code": 500}
         length = dict(scope["headers"]).get(b"content-length")
-        too_big = f"request body larger than {self.max_body} bytes (settings: max_body_bytes)"
         if length is not None and (not length.isdigit() or int(length) > self.max_body):
-            response = JSONResponse({"detail": too_big}, status_code=413)
+            response = JSONResponse({"detail": _BodyTooLarge(self.max_body).detail}, status_code=413)
             await response(scope, receive, send)
             return self._observe(scope, 413, start)
         seen = {"n": 0}
@@ -188,12 +187,7 @@ class _Guard:
                 status["code"] = message["status"]
             await send(message)
 
-        try:
-            await self.app(scope, limited_receive, tracking_send)
-        except _BodyTooLarge:
-            response = JSONResponse({"detail": too_big}, status_code=413)
-            await response(scope, receive, send)
-            status["code"] = 413
+        await self.app(scope, limited_receive, tracking_send)  # _BodyTooLarge becomes FastAPI's 413 response
         self._observe(scope, status["code"], start)
 
     def _observe(self, scope, code: int, start: float) -> None:
@@ -255,16 +249,9 @@ def create_app(settings: Settings) -> FastAPI:
 
     def on_success(job: dict, result: dict) -> None:
         if job["kind"] == "training":  # the model is listed before its job says succeeded
-            import json
-
-            run_dir = catalog.models_dir / job["params"]["name"]
-            data = json.loads((run_dir / "data.json").read_text())
             req = job["params"]["request"]
-            catalog.register_dt(job["params"]["name"], {
-                "kind": "decision-transformer", "variant": req["variant"], "pe": req["pe"], "preset": req["preset"],
-                "seed": req["seed"], "dataset": req["dataset"], "data": {"episodes": data["episodes"], "steps": data["steps"],
-                                                                          "return": data["return"]},
-                "metrics": result.get("metrics"), "config": result.get("config"), "job": job["id"]})
+            catalog.register_run(job["params"]["name"], variant=req["variant"], pe=req["pe"], preset=req["preset"],
+                                 seed=req["seed"], dataset=req["dataset"], config=result.get("config"), job=job["id"])
 
     def recover_dataset(job: dict) -> None:
         """A rollout whose coordinator is gone: commit its closed shards, drop half-written ones."""
@@ -348,11 +335,19 @@ def create_app(settings: Settings) -> FastAPI:
     submitting = threading.Lock()  # a name check and the submit that reserves the name happen together
 
     def active_names(kind: str, key: str) -> set[str]:
-        return {j["params"]["request"][key] for j in store.jobs(kind, limit=10_000) if j["state"] in ("queued", "running")}
+        return {j["params"]["request"][key] for state in ACTIVE for j in store.jobs(kind, state=state, limit=10_000)}
 
     def admit() -> None:
         if store.count_active() >= settings.max_running_jobs + settings.max_queued_jobs:
             raise HTTPException(429, f"the job queue is full ({settings.max_queued_jobs} waiting); try again later")
+
+    def submit_named(kind: str, params: dict, field: str, what: str, taken: Callable[[], bool]) -> str:
+        """Check a name, admit and submit under one lock, so two requests cannot take the same name."""
+        with submitting:
+            if taken():
+                raise _error(409, field, f"{what} already exists; choose another name")
+            admit()
+            return jobs.submit(kind, params)
 
     def job_view(job: dict | None, kind: str) -> dict:
         if job is None:
@@ -405,13 +400,9 @@ def create_app(settings: Settings) -> FastAPI:
         out = catalog.dataset_path(req.dataset, exists=False)
         params = {"request": req.model_dump(), **req.model_dump(), "out": str(out), "ray_address": settings.ray_address,
                   "registry": str(catalog.registry.root)}
-        with submitting:
-            if out.exists() or req.dataset in active_names("rollout", "dataset"):
-                raise _error(409, "dataset", f"dataset {req.dataset!r} already exists; choose another name")
-            admit()
-            job_id = jobs.submit("rollout", params)
+        job_id = submit_named("rollout", params, "dataset", f"dataset {req.dataset!r}",
+                              lambda: out.exists() or req.dataset in active_names("rollout", "dataset"))
         return rollout_view(store.job(job_id))
-
 
     # --- datasets ---------------------------------------------------------------------------------
     @app.get("/v1/datasets", dependencies=Read, tags=["datasets"])
@@ -456,11 +447,8 @@ def create_app(settings: Settings) -> FastAPI:
         name = req.name or f"{req.variant}-{req.pe}-{secrets.token_hex(3)}"
         params = {"request": {**req.model_dump(), "name": name}, **req.model_dump(), "name": name, "data": str(data),
                   "out": str(catalog.models_dir / name)}
-        with submitting:
-            if (catalog.models_dir / name).exists() or name in catalog.model_names() or name in active_names("training", "name"):
-                raise _error(409, "name", f"model {name!r} already exists; choose another name")
-            admit()
-            job_id = jobs.submit("training", params)
+        job_id = submit_named("training", params, "name", f"model {name!r}", lambda: (catalog.models_dir / name).exists()
+                              or name in catalog.model_names() or name in active_names("training", "name"))
         return training_view(store.job(job_id))
 
     # --- models -----------------------------------------------------------------------------------
@@ -478,7 +466,7 @@ def create_app(settings: Settings) -> FastAPI:
     @app.get("/v1/models/{name}/evaluations", dependencies=Read, tags=["models"])
     def model_evaluations(name: Annotated[str, Path(pattern=NAME_PATTERN)]) -> list[dict]:
         """Every evaluation of this model (requested or scheduled), newest first."""
-        return [_evaluation_view(j) for j in store.jobs("evaluation", limit=10_000) if j["params"]["request"]["model"] == name]
+        return [evaluation_view(j) for j in store.jobs("evaluation", limit=10_000) if j["params"]["request"]["model"] == name]
 
     # --- evaluations ------------------------------------------------------------------------------
     def _evaluation_params(req: EvaluationRequest) -> dict:
@@ -493,7 +481,7 @@ def create_app(settings: Settings) -> FastAPI:
         return {"request": req.model_dump(), "source": dataclasses.asdict(source), "facts": facts, "episodes": req.episodes,
                 "seed": req.seed, "workers": settings.eval_workers, "envs": min(8, req.episodes)}
 
-    def _evaluation_view(job: dict | None) -> dict:
+    def evaluation_view(job: dict | None) -> dict:
         view = job_view(job, "evaluation")
         view["model"] = view["request"]["model"]
         return view
@@ -524,13 +512,13 @@ def create_app(settings: Settings) -> FastAPI:
 
     job_routes("rollout", "rollouts", rollout_view)
     job_routes("training", "trainings", training_view)
-    job_routes("evaluation", "evaluations", _evaluation_view)
+    job_routes("evaluation", "evaluations", evaluation_view)
 
     @app.post("/v1/evaluations", status_code=202, dependencies=Write, tags=["evaluations"])
     def create_evaluation(req: EvaluationRequest) -> dict:
         params = _evaluation_params(req)
         admit()
-        return _evaluation_view(store.job(jobs.submit("evaluation", params)))
+        return evaluation_view(store.job(jobs.submit("evaluation", params)))
 
 
     # --- schedules --------------------------------------------------------------------------------
@@ -596,8 +584,7 @@ def create_app(settings: Settings) -> FastAPI:
         row = store.session(session_id)
         if row is None:
             raise HTTPException(404, f"no session {session_id!r}")
-        live = sessions._sessions.get(session_id)
-        return {**row, "steps": live.steps if live else row["steps"]}
+        return {**row, "steps": sessions.steps(session_id, default=row["steps"])}
 
     step_body = {"requestBody": {"required": True, "content": {
         "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},

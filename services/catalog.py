@@ -17,6 +17,7 @@ from services.policies import PolicySource
 NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"  # (the API's pydantic patterns; Python checks use fullmatch)
 NAME_RE = re.compile(r"[a-z0-9][a-z0-9_-]{0,63}")
 MODEL_CARD = "card.json"
+RANDOM_MODEL = {"name": "random", "kind": "random", "card": {"description": "uniform random sub-actions (the floor)"}}
 
 
 def check_name(kind: str, name: str) -> str:
@@ -69,22 +70,65 @@ class Catalog:
     def models(self) -> list[dict]:
         out = [{"name": n, "kind": "decision-transformer", "card": self.dt_card(n)} for n in self.dt_names()]
         out += [{"name": c["name"], "kind": "appo", "card": c} for c in self.registry.cards() if c["name"] not in self.dt_names()]
-        out.append({"name": "random", "kind": "random", "card": {"description": "uniform random sub-actions (the floor)"}})
-        return out
+        return out + [RANDOM_MODEL]
 
     def model(self, name: str) -> dict:
-        for m in self.models():
-            if m["name"] == name:
-                return m
+        """One model by name (the same entry ``models()`` lists); KeyError naming the models."""
+        if name == "random":
+            return RANDOM_MODEL
         check_name("model", name)
+        if (self.models_dir / name / MODEL_CARD).is_file():
+            return {"name": name, "kind": "decision-transformer", "card": self.dt_card(name)}
+        if name in self.registry.names():
+            return {"name": name, "kind": "appo", "card": self.registry.card(name)}
         raise KeyError(f"unknown model {name!r}; models: {', '.join(self.model_names())}")
 
     def register_dt(self, name: str, card: dict) -> None:
-        """Called when a training finishes: the card makes the run a model."""
+        """The card makes a run directory under models/ a model."""
         path = self.models_dir / check_name("model", name) / MODEL_CARD
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps({**card, "name": name, "registered": time.time()}, indent=2))
         tmp.replace(path)
+
+    def register_run(self, name: str, *, variant: str, pe: str, **facts) -> None:
+        """Register ``models/<name>``, a run written by training, with what its data.json and
+        metrics.json say and the given facts (seed, dataset, ...)."""
+        run_dir = self.models_dir / check_name("model", name)
+        data = json.loads((run_dir / "data.json").read_text())
+        metrics = run_dir / "metrics.json"
+        self.register_dt(name, {"kind": "decision-transformer", "variant": variant, "pe": pe,
+                                "data": {k: data[k] for k in ("episodes", "steps", "return")},
+                                "metrics": json.loads(metrics.read_text()) if metrics.is_file() else None, **facts})
+
+    def import_run(self, run: Path, name: str):
+        """Copy a run trained elsewhere (``corridor train``) in as model ``name``; returns its config.
+        ValueError for a bad or taken name or a directory that is not such a run."""
+        import shutil
+
+        from training.train import load_model
+
+        check_name("model", name)
+        run = Path(run)
+        try:
+            _, cfg = load_model(run / "model.pt")
+            data = json.loads((run / "data.json").read_text())
+            missing = [k for k in ("path", "episodes", "steps", "return") if k not in data]
+        except FileNotFoundError as exc:
+            raise ValueError(f"{exc.filename}: not found; give a run directory written by `corridor train`") from None
+        if missing:
+            raise ValueError(f"{run / 'data.json'} lacks {', '.join(missing)}: not a run written by `corridor train`")
+        if (self.models_dir / name).exists() or name in self.model_names():
+            raise ValueError(f"model {name!r} already exists (models: {', '.join(self.model_names())})")
+        staging = self.models_dir / f".{name}.importing"  # not a model name: renamed into place when complete
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir()
+        for f in ("model.pt", "data.json", "metrics.json"):
+            if (run / f).is_file():
+                shutil.copy(run / f, staging / f)
+        staging.rename(self.models_dir / name)
+        self.register_run(name, variant=cfg.model.variant, pe=cfg.model.pe, seed=cfg.seed, dataset=data["path"],
+                          imported_from=str(run))
+        return cfg
 
     def latest(self, variant: str) -> str | None:
         cards = [self.dt_card(n) for n in self.dt_names()]

@@ -417,38 +417,15 @@ def models_import(
     home: Annotated[Optional[Path], typer.Option(help="the server's data root (default: CORRIDOR_HOME or ./var)")] = None,
 ) -> None:
     """Register a run trained with `corridor train` as a server model (copies its weights)."""
-    import shutil
-
-    from services.catalog import Catalog, check_name
+    from services.catalog import Catalog
     from services.settings import Settings
-    from training.train import load_model
 
-    try:
-        check_name("model", name)
-        _, cfg = load_model(run / "model.pt")
-        data = json.loads((run / "data.json").read_text())
-    except (ValueError, FileNotFoundError) as exc:
-        _fail(str(exc), 2)
     catalog = Catalog(home if home is not None else Settings().home)
-    dest = catalog.models_dir / name
-    if dest.exists() or name in catalog.model_names():
-        _fail(f"model {name!r} already exists (models: {', '.join(catalog.model_names())})", 2)
     try:
-        card = {"kind": "decision-transformer", "variant": cfg.model.variant, "pe": cfg.model.pe, "seed": cfg.seed,
-                "dataset": data["path"], "data": {k: data[k] for k in ("episodes", "steps", "return")},
-                "metrics": json.loads((run / "metrics.json").read_text()) if (run / "metrics.json").is_file() else None,
-                "imported_from": str(run)}
-    except KeyError as exc:
-        _fail(f"{run / 'data.json'} lacks {exc}: not a run written by `corridor train`", 2)
-    staging = catalog.models_dir / f".{name}.importing"  # not a model name: renamed into place when complete
-    shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir()
-    for f in ("model.pt", "data.json", "metrics.json"):
-        if (run / f).is_file():
-            shutil.copy(run / f, staging / f)
-    staging.rename(dest)
-    catalog.register_dt(name, card)
-    typer.echo(f"model {name} ({cfg.model.variant}/{cfg.model.pe}) -> {dest}")
+        cfg = catalog.import_run(run, name)
+    except ValueError as exc:
+        _fail(str(exc), 2)
+    typer.echo(f"model {name} ({cfg.model.variant}/{cfg.model.pe}) -> {catalog.models_dir / name}")
 
 
 @app.command("play")

@@ -23,9 +23,6 @@ from services.store import Store
 
 log = logging.getLogger(__name__)
 
-KINDS = ("rollout", "training", "evaluation")
-
-
 # --- the job functions (run inside the job's actor) --------------------------------------------
 def rollout_job(p: dict, report: Callable[[dict], None], stop: Callable[[], bool]) -> dict:
     from workers.appo_policy import ActionMixing

@@ -15,7 +15,7 @@ import uuid
 
 import numpy as np
 
-from datasets.schema import ACTION_NVEC, OBS_SHAPE
+from datasets.schema import OBS_SHAPE
 from services.catalog import Catalog
 from services.store import Store
 
@@ -136,8 +136,12 @@ class Sessions:
             steps = session.steps
         if steps % 50 == 1:
             self.store.touch_session(session_id, steps)
-        assert len(action) == len(ACTION_NVEC)
         return {"session": session_id, "step": steps - 1, **action_json(action)}
+
+    def steps(self, session_id: str, default: int) -> int:
+        """Steps taken by a live session (the store has them only every 50 steps), else ``default``."""
+        session = self._sessions.get(session_id)
+        return session.steps if session is not None else default
 
     def close(self, session_id: str, state: str = "closed") -> dict:
         session = self.get(session_id)

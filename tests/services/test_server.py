@@ -7,7 +7,6 @@ import base64
 import signal
 import time
 
-import httpx
 import numpy as np
 import pytest
 
