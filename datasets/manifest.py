@@ -7,6 +7,7 @@ sees either the old or the new manifest, never half of one.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import re
@@ -87,6 +88,12 @@ class Manifest:
             "extra": self.extra,
             "shards": [dataclasses.asdict(s) for s in self.shards],
         }
+
+    def sha256(self) -> str:
+        """Content hash: canonical JSON of everything but the creation time, so one recipe played
+        again (same policy, seeds, workers, steps) gives the same hash."""
+        content = {k: v for k, v in self.to_json().items() if k != "created"}
+        return hashlib.sha256(json.dumps(content, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
     def save(self, directory: Path) -> None:
         path = Path(directory) / MANIFEST_NAME

@@ -160,11 +160,30 @@ class TrajectoryDataset:
     # -- steps ------------------------------------------------------------------------------
 
     def load_into_memory(self, fields: tuple[str, ...] = ("obs", "action")) -> "TrajectoryDataset":
-        """Read whole step columns into RAM; later reads of those fields never touch the files."""
+        """Read whole step columns into RAM; later reads of those fields never touch the files.
+
+        Observations are kept channels-last, (N, 72, 128, 3): ``read`` still returns (n, 3, 72, 128),
+        as a strided view, which a channels-last CNN consumes without a transposing copy."""
         for name in fields:
-            if name not in self._memory:
-                self._memory[name] = np.concatenate([s.h5[f"steps/{name}"][()] for s in self.shards]) if self.shards else np.zeros((0, *STEP_FIELDS[name][1]), STEP_FIELDS[name][0])
+            if name in self._memory:
+                continue
+            dtype, shape = STEP_FIELDS[name]
+            if name == "obs":
+                hwc = np.empty((self.num_steps, shape[1], shape[2], shape[0]), dtype)  # (N, H, W, C)
+                for shard, off in zip(self.shards, self._shard_offsets[:-1]):
+                    column = shard.h5["steps/obs"]
+                    for a in range(0, len(column), 4096):  # a slab at a time: no second full-size copy
+                        slab = column[a : a + 4096]
+                        hwc[off + a : off + a + len(slab)] = slab.transpose(0, 2, 3, 1)
+                self._memory[name] = hwc.transpose(0, 3, 1, 2)  # (N, C, H, W) view, channels-last strides
+            else:
+                self._memory[name] = np.concatenate([s.h5[f"steps/{name}"][()] for s in self.shards]) if self.shards else np.zeros((0, *shape), dtype)
         return self
+
+    @property
+    def obs_channels_last(self) -> bool:
+        """True when in-memory observations are stored (N, H, W, C) behind their (N, C, H, W) view."""
+        return "obs" in self._memory
 
     @property
     def in_memory(self) -> tuple[str, ...]:

@@ -34,7 +34,7 @@ SAMPLER_MODES = ("dt-atari", "episode")
 @dataclasses.dataclass
 class WindowBatch:
     returns_to_go: np.ndarray  # (B, K, 1) float32
-    obs: np.ndarray  # (B, K, 3, 72, 128) uint8
+    obs: np.ndarray  # (B, K, 3, 72, 128) uint8; channels-last strides when sampled from memory
     actions: np.ndarray  # (B, K, 4) int64
     timesteps: np.ndarray  # (B, 1) int64 in dt-atari mode, (B, K) in episode mode
     mask: np.ndarray  # (B, K) bool, False on left padding
@@ -97,7 +97,10 @@ class ContextWindowSampler:
             starts, ends = self._episode_bounds(B)
         ds = self.dataset
         rtg = np.zeros((B, K, 1), np.float32)
-        obs = np.zeros((B, K, *OBS_SHAPE), np.uint8)
+        if ds.obs_channels_last:  # same (B, K, C, H, W) shape, stored (B, K, H, W, C): plain copies, no transposes
+            obs = np.zeros((B, K, OBS_SHAPE[1], OBS_SHAPE[2], OBS_SHAPE[0]), np.uint8).transpose(0, 1, 4, 2, 3)
+        else:
+            obs = np.zeros((B, K, *OBS_SHAPE), np.uint8)
         actions = np.zeros((B, K, 4), np.int64)
         mask = np.zeros((B, K), bool)
         per_step_t = np.zeros((B, K), np.int64)

@@ -276,7 +276,8 @@ def train_dt(
     max_timesteps: Annotated[Optional[int], typer.Option(help="override: dataset steps used")] = None,
     sampler_mode: Annotated[Optional[str], typer.Option(help="override: dt-atari or episode")] = None,
     device: Annotated[Optional[str], typer.Option(help="override: auto, cpu or cuda")] = None,
-    bf16: Annotated[Optional[bool], typer.Option(help="override: bf16 autocast")] = None,
+    bf16: Annotated[Optional[str], typer.Option(help="override: bf16 autocast, auto (native bf16 only), on or off")] = None,
+    checkpoint_every: Annotated[float, typer.Option(help="seconds of wall time between checkpoints (0: epoch ends only)")] = 300.0,
     eval_episodes: Annotated[int, typer.Option(help="episodes played after each epoch (0: none)")] = 10,
     eval_envs: Annotated[int, typer.Option(help="environments stepped together in the per-epoch evaluation")] = 4,
 ) -> None:
@@ -292,13 +293,18 @@ def train_dt(
         config = preset_config(preset, variant=variant, pe=pe, seed=seed, **overrides)
         with TrajectoryDataset.open(data) as dataset:
             evaluate_epoch = _epoch_evaluator(eval_episodes, eval_envs, float(dataset.episode_returns.max()), seed) if eval_episodes else None
-            metrics = run(config, dataset, out, resume=resume, evaluate=evaluate_epoch)
+            metrics = run(config, dataset, out, resume=resume, evaluate=evaluate_epoch,
+                          checkpoint_every=checkpoint_every, handle_signals=True)
     except (ValueError, FileExistsError, FileNotFoundError) as exc:
         _fail(str(exc), 2)
     except DatasetError as exc:
         _fail(str(exc))
+    if metrics.get("stopped"):
+        signum = getattr(signal, metrics.get("signal", "SIGINT"), signal.SIGINT)
+        _fail(f"stopped by {metrics.get('signal', 'request')} at step {metrics['step']} of {metrics['total_steps']}: "
+              f"checkpoint {out / 'model.pt'}; continue with the same command and --resume", 128 + int(signum))
     typer.echo(f"trained {variant}/{pe}: {metrics['step']} steps, loss {metrics['loss']:.3f}, "
-               f"{metrics['tokens_per_second']:.0f} tokens/s -> {out}")
+               f"{metrics.get('tokens_per_second', 0):.0f} tokens/s, {metrics['precision']} ({metrics['precision_reason']}) -> {out}")
 
 
 def _epoch_evaluator(episodes: int, envs: int, target: float, seed: int):

@@ -12,6 +12,8 @@ import dataclasses
 
 from datasets.schema import ACTION_NVEC
 
+BF16_MODES = ("auto", "on", "off")
+
 VARIANTS = ("baseline", "mat", "msat")
 PE_MODES = ("standard", "none", "action-fourier")
 
@@ -76,12 +78,14 @@ class TrainConfig:
     in_memory: bool = True
     seed: int = 0
     device: str = "auto"
-    bf16: bool = False
-    """bf16 autocast for the forward pass"""
+    bf16: str = "auto"
+    """bf16 autocast: 'auto' (only where the hardware runs bf16 natively: AMX/AVX512-BF16 CPUs, bf16 CUDA), 'on', 'off'"""
 
     def __post_init__(self) -> None:
         if self.warmup_unit not in ("steps", "tokens"):
             raise ValueError(f"warmup_unit must be 'steps' or 'tokens', got {self.warmup_unit!r}")
+        if self.bf16 not in BF16_MODES:
+            raise ValueError(f"unknown bf16 mode {self.bf16!r}; choose one of {', '.join(BF16_MODES)}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda; got {self.device!r}")
         for name in ("batch_size", "epochs", "max_timesteps"):
@@ -95,7 +99,7 @@ PRESETS: dict[str, dict] = {
                    batch_size=128, learning_rate=5e-3, warmup=2000, epochs=5, max_timesteps=500_000),
     # one variant on ~100k timesteps in roughly half an hour on 2 CPU cores
     "cpu": dict(model=dict(n_layer=4, n_head=4, d_model=128, context_len=30),
-                batch_size=64, learning_rate=1e-3, warmup=100, epochs=1, max_timesteps=100_000, bf16=True),
+                batch_size=64, learning_rate=1e-3, warmup=100, epochs=1, max_timesteps=100_000),
     # seconds, for tests
     "tiny": dict(model=dict(n_layer=2, n_head=2, d_model=32, context_len=8, embd_pdrop=0.0, resid_pdrop=0.0, attn_pdrop=0.0),
                  batch_size=16, learning_rate=1e-3, warmup=10, epochs=1, max_timesteps=5_000),

@@ -1,17 +1,29 @@
 """Training a Decision Transformer on a corridor dataset: ``run(config, dataset, out)``.
 
 AdamW (weight decay on weight matrices only), linear warmup then cosine decay to 10%, gradient
-clipping, optional bf16 autocast, CleanRL-style metric names to TensorBoard, a progress bar, and
-checkpoints that hold the weights and the full config. Resuming with a config other than the
-saved one is an error. Per-epoch evaluation is a callback: training never imports the workers.
+clipping, bf16 autocast where the machine runs it natively (``training.precision``),
+CleanRL-style metric names to TensorBoard, a progress bar, and a per-step loss curve
+(``losses.csv``).
+
+A run survives interruption. ``model.pt`` is written atomically (temporary file, then rename)
+every ``checkpoint_every`` seconds, at each epoch's end, and when ``stop()`` turns true or, with
+``handle_signals``, on SIGTERM/SIGINT. It holds the weights, the optimizer, the step counters,
+the sampler's and torch's RNG states and the loss curve, so ``resume=True`` continues mid-epoch
+with the very batches and dropout masks the uninterrupted run would have drawn. Resuming with a
+config other than the saved one is an error. Per-epoch evaluation is a callback: training never
+imports the workers.
 """
 
 from __future__ import annotations
 
+import contextlib
+import csv
 import dataclasses
 import json
 import logging
 import math
+import signal
+import threading
 import time
 from pathlib import Path
 from typing import Callable
@@ -20,12 +32,17 @@ import numpy as np
 import torch
 
 from datasets import ContextWindowSampler, TrajectoryDataset
+from datasets.schema import ACTION_NVEC
 from training.config import ModelConfig, TrainConfig
 from training.models import DecisionTransformer
+from training.precision import Precision, machine_info, resolve_precision
 
 log = logging.getLogger(__name__)
 
 CHECKPOINT = "model.pt"
+LOSS_CURVE = "losses.csv"
+CURVE_COLUMNS = ("step", "loss", "lr", "grad_norm")
+DEFAULT_CHECKPOINT_EVERY_S = 300.0
 
 
 def resolve_device(device: str) -> torch.device:
@@ -42,6 +59,8 @@ def config_from_json(obj: dict) -> TrainConfig:
     obj = dict(obj)
     obj["model"] = ModelConfig(**obj["model"])
     obj["betas"] = tuple(obj["betas"])
+    if isinstance(obj.get("bf16"), bool):  # checkpoints from before bf16 had an 'auto' mode
+        obj["bf16"] = "on" if obj["bf16"] else "off"
     return TrainConfig(**obj)
 
 
@@ -54,6 +73,7 @@ def lr_factor(progress: float, warmup: float, total: float) -> float:
 
 
 def batch_to_tensors(batch, device: torch.device) -> dict[str, torch.Tensor]:
+    """numpy batch -> tensors without copies on CPU (channels-last frames keep their strides)."""
     return {
         "returns_to_go": torch.from_numpy(batch.returns_to_go).to(device),
         "obs": torch.from_numpy(batch.obs).to(device),
@@ -61,6 +81,24 @@ def batch_to_tensors(batch, device: torch.device) -> dict[str, torch.Tensor]:
         "timesteps": torch.from_numpy(batch.timesteps).to(device),
         "mask": torch.from_numpy(batch.mask).to(device),
     }
+
+
+def train_step(model: DecisionTransformer, optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor],
+               precision: Precision, grad_clip: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """One optimizer step; returns (loss, gradient norm) as tensors. The benchmark times this very function."""
+    device_type = batch["obs"].device.type
+    with torch.autocast(device_type, dtype=torch.bfloat16, enabled=precision.bf16):
+        logits = model(batch["returns_to_go"], batch["obs"], batch["actions"], batch["timesteps"], batch["mask"])
+    loss = model.loss(logits.float(), batch["actions"], batch["mask"])
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    optimizer.step()
+    return loss.detach(), grad_norm
+
+
+def make_optimizer(model: DecisionTransformer, config: TrainConfig) -> torch.optim.Optimizer:
+    return torch.optim.AdamW(model.param_groups(config.weight_decay), lr=config.learning_rate, betas=config.betas)
 
 
 @torch.no_grad()
@@ -72,13 +110,51 @@ def action_accuracy(model: DecisionTransformer, sampler: ContextWindowSampler, b
         t = batch_to_tensors(sampler.sample(), device)
         logits = model(t["returns_to_go"], t["obs"], t["actions"], t["timesteps"], t["mask"])
         real = t["mask"].cpu().numpy().astype(bool)
-        preds.append(torch.stack([p.argmax(-1) for p in torch.split(logits, (3, 3, 3, 2), dim=-1)], -1).cpu().numpy()[real])
+        preds.append(torch.stack([p.argmax(-1) for p in torch.split(logits, ACTION_NVEC, dim=-1)], -1).cpu().numpy()[real])
         labels.append(t["actions"].cpu().numpy()[real])
     model.train()
     pred, lab = np.concatenate(preds), np.concatenate(labels)
-    accuracy = [float((pred[:, j] == lab[:, j]).mean()) for j in range(4)]
-    majority = [float(np.bincount(lab[:, j], minlength=n).max() / len(lab)) for j, n in enumerate((3, 3, 3, 2))]
+    accuracy = [float((pred[:, j] == lab[:, j]).mean()) for j in range(len(ACTION_NVEC))]
+    majority = [float(np.bincount(lab[:, j], minlength=n).max() / len(lab)) for j, n in enumerate(ACTION_NVEC)]
     return {"accuracy": accuracy, "majority": majority, "steps": int(len(lab))}
+
+
+@dataclasses.dataclass
+class _Schedule:
+    """How many steps the run takes, and how the learning rate moves along them."""
+
+    steps_per_epoch: int
+    total_steps: int
+    labels_per_step: int
+    warmup: float
+    total_units: float
+
+    @classmethod
+    def of(cls, config: TrainConfig, dataset_steps: int) -> "_Schedule":
+        steps_per_epoch = max(1, min(dataset_steps, config.max_timesteps) // config.batch_size)
+        total_steps = steps_per_epoch * config.epochs
+        labels = config.batch_size * config.model.context_len
+        total_units = total_steps if config.warmup_unit == "steps" else total_steps * labels
+        return cls(steps_per_epoch, total_steps, labels, config.warmup, total_units)
+
+    def lr(self, config: TrainConfig, state: dict) -> float:
+        units = state["step"] if config.warmup_unit == "steps" else state["tokens"]
+        return config.learning_rate * lr_factor(units, self.warmup, self.total_units)
+
+
+@contextlib.contextmanager
+def _stop_on_signals(enabled: bool):
+    """While active, SIGTERM and SIGINT set a flag (the loop then checkpoints and returns) instead of killing."""
+    received: list[int] = []
+    if not enabled or threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+    previous = {sig: signal.signal(sig, lambda signum, _frame: received.append(signum)) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield received
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def run(
@@ -91,110 +167,166 @@ def run(
     progress: bool = True,
     on_step: Callable[[dict], None] | None = None,
     stop: Callable[[], bool] | None = None,
+    checkpoint_every: float = DEFAULT_CHECKPOINT_EVERY_S,
+    handle_signals: bool = False,
 ) -> dict:
     """Train; returns the final metrics. ``evaluate(model, epoch)`` runs after each epoch if given;
-    ``on_step(metrics)`` every 10 steps; ``stop()`` true ends training early with a checkpoint
-    (the metrics then say ``stopped``; the run can be resumed)."""
+    ``on_step(metrics)`` every 10 steps; ``stop()`` true, or a signal with ``handle_signals``, ends
+    training early with a checkpoint (the metrics then say ``stopped``; ``resume=True`` continues it).
+    ``checkpoint_every`` is in seconds of wall time (0: only at epoch ends and on stopping)."""
     out = Path(out)
     ckpt_path = out / CHECKPOINT
-    torch.manual_seed(config.seed)
     device = resolve_device(config.device)
+    precision = resolve_precision(config.bf16, device)
+    machine = machine_info(device, precision)
+    log.info("precision %s: %s (%s, %d threads)", precision.name, precision.reason, machine["cpu"], machine["threads"])
+    torch.manual_seed(config.seed)
     model = DecisionTransformer(config.model).to(device)
-    optimizer = torch.optim.AdamW(model.param_groups(config.weight_decay), lr=config.learning_rate, betas=config.betas)
-    state = {"step": 0, "tokens": 0, "epoch": 0}
+    optimizer = make_optimizer(model, config)
+    sampler = ContextWindowSampler(dataset, config.model.context_len, config.batch_size, mode=config.sampler_mode,
+                                   seed=config.seed, in_memory=config.in_memory)
+    state = {"step": 0, "tokens": 0, "epoch": 0, "wall_s": 0.0}
+    curve: list[tuple[int, float, float, float]] = []
     if resume:
-        if not ckpt_path.is_file():
-            raise FileNotFoundError(f"--resume given but {ckpt_path} does not exist")
-        saved = torch.load(ckpt_path, map_location=device, weights_only=True)
-        saved_config = config_from_json(json.loads(saved["config"]))
-        if saved_config != config:
-            saved_json, asked_json = config_to_json(saved_config), config_to_json(config)
-            diff = {k: (v, asked_json.get(k)) for k, v in saved_json.items() if asked_json.get(k) != v}
-            raise ValueError(f"--resume with a different config than {ckpt_path} was trained with: {diff} (saved, requested)")
-        model.load_state_dict(saved["model"])
-        optimizer.load_state_dict(saved["optimizer"])
-        state = dict(saved["state"])
+        state, curve = _restore(ckpt_path, config, model, optimizer, sampler, device)
+        log.info("resumed %s at step %d", ckpt_path, state["step"])
     elif ckpt_path.exists():
         raise FileExistsError(f"{ckpt_path} already exists; pass --resume to continue it or choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     summary = dataset.summary()
     (out / "data.json").write_text(json.dumps({"path": summary["path"], "episodes": summary["episodes"], "steps": summary["steps"],
-                                               "return": summary["return"], "policy": summary["provenance"]["policy"]}, indent=2))
-    steps_used = min(dataset.num_steps, config.max_timesteps)
-    steps_per_epoch = max(1, steps_used // config.batch_size)
-    total_steps = steps_per_epoch * config.epochs
-    labels_per_step = config.batch_size * config.model.context_len
-    if config.warmup_unit == "steps":
-        warmup, total = config.warmup, total_steps
-    else:
-        warmup, total = config.warmup, total_steps * labels_per_step
-    sampler = ContextWindowSampler(dataset, config.model.context_len, config.batch_size, mode=config.sampler_mode,
-                                   seed=config.seed + state["step"], in_memory=config.in_memory)
+                                               "return": summary["return"], "policy": summary["provenance"]["policy"],
+                                               "manifest_sha256": dataset.manifest.sha256()}, indent=2))
+    schedule = _Schedule.of(config, dataset.num_steps)
+    total_steps = schedule.total_steps
     writer = _summary_writer(out)
+    writer.add_text("charts/precision", f"{precision.name}: {precision.reason}", state["step"])
     bar = _progress_bar(total_steps, state["step"], progress)
     metrics: dict = {}
     model.train()
-    t_start = time.perf_counter()
+    t_session = time.perf_counter()
+    wall_before = state["wall_s"]
+    last_checkpoint = time.monotonic()
     sample_time = 0.0
-    while state["step"] < total_steps:
-        if stop is not None and stop():
-            metrics["stopped"] = True
-            break
-        t0 = time.perf_counter()
-        batch = batch_to_tensors(sampler.sample(), device)
-        t1 = time.perf_counter()
-        sample_time += t1 - t0
-        progress_units = state["step"] if config.warmup_unit == "steps" else state["tokens"]
-        lr = config.learning_rate * lr_factor(progress_units, warmup, total)
-        for group in optimizer.param_groups:
-            group["lr"] = lr
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.bf16):
-            logits = model(batch["returns_to_go"], batch["obs"], batch["actions"], batch["timesteps"], batch["mask"])
-        loss = model.loss(logits.float(), batch["actions"], batch["mask"])
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-        optimizer.step()
-        state["step"] += 1
-        state["tokens"] += int(batch["mask"].sum())
-        elapsed = time.perf_counter() - t_start
-        tokens_per_s = state["step"] * labels_per_step * config.model.tokens_per_step / max(elapsed, 1e-9)
-        if state["step"] % 10 == 0 or state["step"] == total_steps:
-            writer.add_scalar("losses/action_loss", loss.item(), state["step"])
-            writer.add_scalar("losses/grad_norm", float(grad_norm), state["step"])
-            writer.add_scalar("charts/learning_rate", lr, state["step"])
-            writer.add_scalar("charts/tokens_per_second", tokens_per_s, state["step"])
-            writer.add_scalar("charts/sampler_seconds_per_batch", sample_time / state["step"], state["step"])
-        bar.update(1)
-        bar.set_postfix(loss=f"{loss.item():.3f}", lr=f"{lr:.2e}")
-        metrics = {"step": state["step"], "loss": loss.item(), "lr": lr, "tokens_per_second": tokens_per_s,
-                   "sampler_seconds_per_batch": sample_time / state["step"], "total_steps": total_steps,
-                   "epoch": state["epoch"]}
-        if on_step is not None and (state["step"] % 10 == 0 or state["step"] == total_steps):
-            on_step(metrics)
-        if state["step"] % steps_per_epoch == 0:
-            state["epoch"] += 1
-            save_checkpoint(ckpt_path, model, optimizer, config, state)
-            if evaluate is not None:
-                result = evaluate(model, state["epoch"])
-                for key, value in result.items():
-                    if isinstance(value, (int, float)):
-                        writer.add_scalar(f"charts/eval_{key}", value, state["step"])
-                metrics["eval"] = result
-                model.train()
-    bar.close()
-    writer.close()
-    save_checkpoint(ckpt_path, model, optimizer, config, state)
+    steps_this_session = 0
+
+    def checkpoint() -> None:
+        state["wall_s"] = wall_before + time.perf_counter() - t_session
+        save_checkpoint(ckpt_path, model, optimizer, config, state, sampler=sampler, curve=curve)
+        _write_curve(out / LOSS_CURVE, curve)
+
+    with _stop_on_signals(handle_signals) as signals:
+        while state["step"] < total_steps:
+            if signals or (stop is not None and stop()):
+                metrics["stopped"] = True
+                if signals:
+                    metrics["signal"] = signal.Signals(signals[0]).name
+                break
+            t0 = time.perf_counter()
+            batch = batch_to_tensors(sampler.sample(), device)
+            sample_time += time.perf_counter() - t0
+            lr = schedule.lr(config, state)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            loss_t, grad_norm_t = train_step(model, optimizer, batch, precision, config.grad_clip)
+            loss, grad_norm = float(loss_t), float(grad_norm_t)
+            state["step"] += 1
+            state["tokens"] += int(batch["mask"].sum())
+            steps_this_session += 1
+            curve.append((state["step"], loss, lr, grad_norm))
+            elapsed = time.perf_counter() - t_session
+            tokens_per_s = steps_this_session * schedule.labels_per_step * config.model.tokens_per_step / max(elapsed, 1e-9)
+            metrics = {"step": state["step"], "loss": loss, "lr": lr, "tokens_per_second": tokens_per_s,
+                       "steps_per_second": steps_this_session / max(elapsed, 1e-9),
+                       "sampler_seconds_per_batch": sample_time / steps_this_session, "total_steps": total_steps,
+                       "epoch": state["epoch"]}
+            if state["step"] % 10 == 0 or state["step"] == total_steps:
+                writer.add_scalar("losses/action_loss", loss, state["step"])
+                writer.add_scalar("losses/grad_norm", grad_norm, state["step"])
+                writer.add_scalar("charts/learning_rate", lr, state["step"])
+                writer.add_scalar("charts/tokens_per_second", tokens_per_s, state["step"])
+                writer.add_scalar("charts/SPS", metrics["steps_per_second"], state["step"])
+                writer.add_scalar("charts/sampler_seconds_per_batch", metrics["sampler_seconds_per_batch"], state["step"])
+                if on_step is not None:
+                    on_step(metrics)
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss:.3f}", lr=f"{lr:.2e}")
+            if state["step"] % schedule.steps_per_epoch == 0:
+                state["epoch"] += 1
+                checkpoint()
+                last_checkpoint = time.monotonic()
+                if evaluate is not None:
+                    result = evaluate(model, state["epoch"])
+                    for key, value in result.items():
+                        if isinstance(value, (int, float)):
+                            writer.add_scalar(f"charts/eval_{key}", value, state["step"])
+                    metrics["eval"] = result
+                    model.train()
+            elif checkpoint_every and time.monotonic() - last_checkpoint >= checkpoint_every:
+                checkpoint()
+                last_checkpoint = time.monotonic()
+        bar.close()
+        writer.close()
+        checkpoint()
+    if "loss" not in metrics and curve:  # nothing left to train this session
+        metrics["loss"] = curve[-1][1]
+    metrics.update(step=state["step"], total_steps=total_steps, wall_s=state["wall_s"], machine=machine,
+                   precision=precision.name, precision_reason=precision.reason)
     if not metrics.get("stopped"):  # metrics.json marks a finished run
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
 
 
-def save_checkpoint(path: Path, model, optimizer, config: TrainConfig, state: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "config": json.dumps(config_to_json(config)),
-                "state": state}, tmp)
+def _restore(ckpt_path: Path, config: TrainConfig, model, optimizer, sampler: ContextWindowSampler, device) -> tuple[dict, list]:
+    if not ckpt_path.is_file():
+        raise FileNotFoundError(f"--resume given but {ckpt_path} does not exist")
+    saved = torch.load(ckpt_path, map_location=device, weights_only=True)
+    saved_config = config_from_json(json.loads(saved["config"]))
+    if saved_config != config:
+        saved_json, asked_json = config_to_json(saved_config), config_to_json(config)
+        diff = {k: (v, asked_json.get(k)) for k, v in saved_json.items() if asked_json.get(k) != v}
+        raise ValueError(f"--resume with a different config than {ckpt_path} was trained with: {diff} (saved, requested)")
+    model.load_state_dict(saved["model"])
+    optimizer.load_state_dict(saved["optimizer"])
+    state = {"wall_s": 0.0, **saved["state"]}
+    if "sampler_rng" in saved:
+        sampler.rng.bit_generator.state = json.loads(saved["sampler_rng"])
+        torch.set_rng_state(saved["torch_rng"])
+    else:  # a checkpoint from before mid-epoch resume: a fresh stream, as those runs did
+        sampler.rng = np.random.default_rng(config.seed + state["step"])
+    curve = [tuple(row) for row in saved["curve"].tolist()] if "curve" in saved else []
+    curve = [(int(s), loss, lr, g) for s, loss, lr, g in curve if s <= state["step"]]
+    return state, curve
+
+
+def save_checkpoint(path: Path, model, optimizer, config: TrainConfig, state: dict, *,
+                    sampler: ContextWindowSampler | None = None, curve: list | None = None) -> None:
+    """Atomically: a temporary file in the same directory, then rename over the old checkpoint."""
+    payload = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "config": json.dumps(config_to_json(config)),
+               "state": dict(state)}
+    if sampler is not None:
+        payload["sampler_rng"] = json.dumps(sampler.rng.bit_generator.state)
+        payload["torch_rng"] = torch.get_rng_state()
+    if curve is not None:
+        payload["curve"] = torch.tensor(curve, dtype=torch.float64).reshape(-1, len(CURVE_COLUMNS))
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(payload, tmp)
     tmp.replace(path)
+
+
+def _write_curve(path: Path, curve: list) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(CURVE_COLUMNS)
+        w.writerows((s, f"{loss:.6g}", f"{lr:.6g}", f"{g:.6g}") for s, loss, lr, g in curve)
+    tmp.replace(path)
+
+
+def read_curve(path: Path) -> list[dict]:
+    """The per-step loss curve a run wrote (``losses.csv``)."""
+    with open(path, newline="") as fh:
+        return [{k: (int(v) if k == "step" else float(v)) for k, v in row.items()} for row in csv.DictReader(fh)]
 
 
 def load_model(path: Path, device: str = "cpu") -> tuple[DecisionTransformer, TrainConfig]:

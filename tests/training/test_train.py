@@ -83,3 +83,69 @@ def test_eval_plays_a_trained_model_the_expert_and_random(expert_data, tmp_path,
     assert one["seeds"] == two["seeds"] and one["returns"] == pytest.approx(two["returns"]), "parallel = sequential when greedy"
     proc = run_cli("eval", "--model", "nonexistent", "--episodes", 2, check=False)
     assert proc.returncode == 2 and "unknown policy 'nonexistent'" in proc.stderr
+
+
+def _weights(path):
+    return torch.load(path, weights_only=True)["model"]
+
+
+def test_a_run_stopped_midway_resumes_to_the_same_batches_and_weights(expert_data, tmp_path):
+    """Run N steps straight; run k steps, stop, resume to N: the same loss at every step, the same weights.
+    Dropout is on, so torch's RNG state has to come back too, not only the sampler's."""
+    from training.train import read_curve
+
+    config = preset_config("tiny", variant="msat", max_timesteps=800, epochs=2, embd_pdrop=0.1, resid_pdrop=0.1, attn_pdrop=0.2)
+    with TrajectoryDataset.open(expert_data / "heldout") as ds:
+        straight = run(config, ds, tmp_path / "straight", progress=False)
+        calls = {"n": 0}
+
+        def stop_after_17() -> bool:
+            calls["n"] += 1
+            return calls["n"] > 17
+
+        stopped = run(config, ds, tmp_path / "split", progress=False, stop=stop_after_17)
+        assert stopped["stopped"] and stopped["step"] == 17 and not (tmp_path / "split" / "metrics.json").exists()
+        resumed = run(config, ds, tmp_path / "split", progress=False, resume=True)
+    assert straight["total_steps"] == resumed["step"] == 100
+    a, b = read_curve(tmp_path / "straight" / "losses.csv"), read_curve(tmp_path / "split" / "losses.csv")
+    assert [r["step"] for r in a] == [r["step"] for r in b] == list(range(1, 101))
+    np.testing.assert_allclose([r["loss"] for r in b], [r["loss"] for r in a], rtol=1e-4)
+    wa, wb = _weights(tmp_path / "straight" / "model.pt"), _weights(tmp_path / "split" / "model.pt")
+    for name in wa:
+        torch.testing.assert_close(wb[name], wa[name], rtol=1e-4, atol=1e-5, msg=name)
+    # a wrong resume (fresh sampler stream) would draw other batches: the curve would part at step 18
+    assert abs(a[17]["loss"] - b[17]["loss"]) < 1e-3
+
+
+def test_sigterm_checkpoints_and_resume_finishes_the_same_run(expert_data, tmp_path):
+    """The real CLI: SIGTERM mid-run -> checkpoint, exit 143; --resume ends where a straight run ends.
+    fp32, so that the comparison is of the resume and not of bf16 kernels' reduction order."""
+    import signal
+    import subprocess
+    import time
+
+    from conftest import CORRIDOR, REPO
+    from training.train import read_curve
+
+    args = ["train", "--data", expert_data / "heldout", "--preset", "tiny", "--variant", "mat", "--max-timesteps", 800,
+            "--epochs", 8, "--eval-episodes", 0, "--checkpoint-every", 0, "--bf16", "off"]
+    run_cli(*args, "--out", tmp_path / "straight")
+    out = tmp_path / "split"
+    proc = subprocess.Popen([*CORRIDOR, *map(str, args), "--out", str(out)], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (out / "losses.csv").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)  # the first epoch's checkpoint is written: training is under way
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    assert "stopped by SIGTERM at step" in err and "--resume" in err
+    saved = torch.load(out / "model.pt", weights_only=True)
+    assert 50 <= saved["state"]["step"] < 400 and not (out / "metrics.json").exists()
+    run_cli(*args, "--out", out, "--resume")
+    a, b = read_curve(tmp_path / "straight" / "losses.csv"), read_curve(out / "losses.csv")
+    assert len(a) == len(b) == 400
+    np.testing.assert_allclose([r["loss"] for r in b], [r["loss"] for r in a], rtol=1e-4)
+    wa, wb = _weights(tmp_path / "straight" / "model.pt"), _weights(out / "model.pt")
+    for name in wa:
+        torch.testing.assert_close(wb[name], wa[name], rtol=1e-4, atol=1e-5, msg=name)

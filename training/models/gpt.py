@@ -5,6 +5,13 @@ minGPT/nanoGPT style: pre-LayerNorm blocks, causal self-attention through
 n = 1 (baseline) or 4 (mat, msat); actions are predicted from the output at each step's state
 token, i.e. before that step's action tokens, as 4 categorical heads split 3/3/3/2.
 
+On CPU, training takes two faster routes with the same maths (measured in
+``benchmarks/bench_training.py``): dropout draws its keep-mask from 16 random bits per element
+(``p`` rounded to 1/65536) instead of ``bernoulli_``, and attention with attention dropout is
+written out (scaled_dot_product_attention falls back to its slow math kernel when dropout is on).
+The state CNN takes the uint8 frames straight to the compute dtype (0..255 is exact in bf16),
+with the 1/255 scaling folded into the first convolution, in channels-last layout.
+
 Position encoding (``pe``):
 * ``standard``: as the original DT, a global timestep embedding (of the window's first timestep
   in dt-atari windows, per step otherwise) added to every token, plus a learned position
@@ -31,6 +38,53 @@ from training.models.msat import MsatActionTokenizer
 TOKENIZERS = {"baseline": BaselineActionTokenizer, "mat": MatActionTokenizer, "msat": MsatActionTokenizer}
 
 
+def cpu_dropout(x: torch.Tensor, p: float) -> torch.Tensor:
+    """Inverted dropout with a keep-mask from 16 random bits per element: P(keep) = 1 - p to 2**-16.
+
+    ``bernoulli_`` costs ~10 ns per element on CPU; 64-bit ``random_`` viewed as four 16-bit
+    draws costs a tenth of that. The draws come from torch's CPU generator, so
+    ``torch.manual_seed`` and ``torch.get_rng_state`` cover them."""
+    return x * _keep_mask(x.shape, p).to(x.dtype) * (1.0 / (1.0 - p))
+
+
+def _keep_mask(shape: torch.Size, p: float) -> torch.Tensor:
+    n = math.prod(shape)
+    bits = torch.empty((n + 3) // 4, dtype=torch.int64).random_(-(2**63), None)  # (n/4,) 64 random bits each
+    return bits.view(torch.int16)[:n].view(shape) >= round(-32768 + p * 65536)  # int16 uniform on [-32768, 32767]
+
+
+class Dropout(nn.Dropout):
+    """``nn.Dropout`` that takes :func:`cpu_dropout` on CPU."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.p == 0.0:
+            return x
+        if x.device.type != "cpu":
+            return F.dropout(x, self.p, True)
+        return cpu_dropout(x, self.p)
+
+
+def attention_with_dropout(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, attn_mask: torch.Tensor | None, p: float) -> torch.Tensor:
+    """Causal attention with dropout on the weights, written out: (B, nh, T, hs) -> (B, nh, T, hs).
+
+    The (T, T) weights are the big tensors here, so they are touched as few times as possible:
+    scale and causal mask go into one ``baddbmm``; under autocast the softmax stays in the
+    matmul's dtype (it accumulates in fp32 inside), and the dropout's 1/(1-p) is applied to the
+    (T, hs) output instead of the (T, T) weights."""
+    B, nh, T, hs = q.shape
+    if attn_mask is None:
+        bias = torch.zeros(T, T, dtype=q.dtype, device=q.device).masked_fill_(
+            ~torch.ones(T, T, dtype=torch.bool, device=q.device).tril(), float("-inf"))  # (T, T)
+        att = torch.baddbmm(bias, q.reshape(B * nh, T, hs), k.reshape(B * nh, T, hs).transpose(1, 2),
+                            alpha=1.0 / math.sqrt(hs)).view(B, nh, T, T)
+    else:
+        att = ((q * (1.0 / math.sqrt(hs))) @ k.transpose(-2, -1)).masked_fill(~attn_mask, float("-inf"))  # (B, nh, T, T)
+    with torch.autocast(q.device.type, enabled=False):
+        att = torch.softmax(att, dim=-1)
+    keep = _keep_mask(att.shape, p).to(att.dtype)  # (B, nh, T, T) of 0 and 1
+    return ((att * keep) @ v) * (1.0 / (1.0 - p))
+
+
 class CausalSelfAttention(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -38,14 +92,16 @@ class CausalSelfAttention(nn.Module):
         self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model)
         self.proj = nn.Linear(cfg.d_model, cfg.d_model)
         self.attn_pdrop = cfg.attn_pdrop
-        self.resid_drop = nn.Dropout(cfg.resid_pdrop)
+        self.resid_drop = Dropout(cfg.resid_pdrop)
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None) -> torch.Tensor:
         B, T, C = x.shape
         q, k, v = self.qkv(x).split(C, dim=2)
         q, k, v = (t.view(B, T, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))  # (B, nh, T, hs)
         dropout = self.attn_pdrop if self.training else 0.0
-        if attn_mask is None:
+        if dropout > 0.0 and x.device.type == "cpu":
+            y = attention_with_dropout(q, k, v, attn_mask, dropout)
+        elif attn_mask is None:
             y = F.scaled_dot_product_attention(q, k, v, dropout_p=dropout, is_causal=True)
         else:
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout)
@@ -60,7 +116,7 @@ class Block(nn.Module):
         self.attn = CausalSelfAttention(cfg)
         self.ln_2 = nn.LayerNorm(cfg.d_model)
         self.mlp = nn.Sequential(
-            nn.Linear(cfg.d_model, 4 * cfg.d_model), nn.GELU(), nn.Linear(4 * cfg.d_model, cfg.d_model), nn.Dropout(cfg.resid_pdrop)
+            nn.Linear(cfg.d_model, 4 * cfg.d_model), nn.GELU(), nn.Linear(4 * cfg.d_model, cfg.d_model), Dropout(cfg.resid_pdrop)
         )
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None) -> torch.Tensor:
@@ -85,9 +141,9 @@ class DecisionTransformer(nn.Module):
         C, K, tps = cfg.d_model, cfg.context_len, cfg.tokens_per_step
         # the original DT's Atari state encoder, on 3 x 72 x 128 frames
         self.state_encoder = nn.Sequential(
-            nn.Conv2d(3, 32, 8, stride=4), nn.ReLU(),
-            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
-            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
+            nn.Conv2d(3, 32, 8, stride=4), nn.ReLU(inplace=True),
+            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(inplace=True),
+            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(inplace=True),
             nn.Flatten(), nn.Linear(64 * 5 * 12, C), nn.Tanh(),
         )
         self.rtg_encoder = nn.Sequential(nn.Linear(1, C), nn.Tanh())
@@ -97,11 +153,12 @@ class DecisionTransformer(nn.Module):
             self.pos_emb = nn.Parameter(torch.zeros(1, K * tps, C))
         if cfg.pe == "action-fourier":
             self.register_buffer("action_pe", fourier_positions(cfg.action_tokens, C), persistent=False)
-        self.drop = nn.Dropout(cfg.embd_pdrop)
+        self.drop = Dropout(cfg.embd_pdrop)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
         self.ln_f = nn.LayerNorm(C)
         self.head = nn.Linear(C, sum(ACTION_NVEC), bias=False)
         self.apply(self._init_weights)
+        self.state_encoder.to(memory_format=torch.channels_last)
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:
@@ -157,7 +214,13 @@ class DecisionTransformer(nn.Module):
     def encode_states(self, obs: torch.Tensor) -> torch.Tensor:
         """(B, K, 3, 72, 128) uint8 frames -> (B, K, d_model) state tokens (before position encoding)."""
         B, K = obs.shape[:2]
-        return self.state_encoder(obs.reshape(B * K, *OBS_SHAPE).float() / 255.0).view(B, K, self.cfg.d_model)
+        device = obs.device.type
+        dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else torch.float32
+        # (BK, 3, 72, 128); frames sampled from memory are channels-last already, so this is one plain conversion
+        x = obs.reshape(B * K, *OBS_SHAPE).to(dtype).contiguous(memory_format=torch.channels_last)
+        conv1 = self.state_encoder[0]
+        x = F.conv2d(x, conv1.weight * (1.0 / 255.0), conv1.bias, stride=conv1.stride)  # = conv1(obs / 255)
+        return self.state_encoder[1:](x).view(B, K, self.cfg.d_model)
 
     @staticmethod
     def loss(logits: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
