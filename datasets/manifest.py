@@ -90,9 +90,11 @@ class Manifest:
         }
 
     def sha256(self) -> str:
-        """Content hash: canonical JSON of everything but the creation time, so one recipe played
-        again (same policy, seeds, workers, steps) gives the same hash."""
+        """Content hash: canonical JSON of everything but the creation time, shards in name order
+        (workers commit in whatever order they finish), so one recipe played again (same policy,
+        seeds, workers, steps) gives the same hash."""
         content = {k: v for k, v in self.to_json().items() if k != "created"}
+        content["shards"] = sorted(content["shards"], key=lambda s: s["file"])
         return hashlib.sha256(json.dumps(content, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
     def save(self, directory: Path) -> None:

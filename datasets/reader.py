@@ -19,7 +19,7 @@ import numpy as np
 
 from datasets.errors import ShardError
 from datasets.manifest import Manifest, ShardEntry
-from datasets.schema import EPISODE_FIELDS, STEP_FIELDS, STEP_NBYTES
+from datasets.schema import EPISODE_FIELDS, OPTIONAL_EPISODE_FIELDS, STEP_FIELDS, STEP_NBYTES
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +63,10 @@ class _Shard:
             raise ShardError(path, f"not a readable HDF5 file ({exc})") from exc
         try:
             self._check_schema()
-            self.episodes = {name: self.h5["episodes"][name][()] for name in EPISODE_FIELDS if name != "final_obs"}
+            n_episodes = len(self.h5["episodes/id"])
+            self.episodes = {name: self.h5["episodes"][name][()] if name in self.h5["episodes"] else
+                             np.full(n_episodes, OPTIONAL_EPISODE_FIELDS[name], EPISODE_FIELDS[name][0])
+                             for name in EPISODE_FIELDS if name != "final_obs"}
             self.episodes["policy_id"] = np.array([p.decode() if isinstance(p, bytes) else p for p in self.episodes["policy_id"]])
             self.reward = self.h5["steps/reward"][()]
         except ShardError:
@@ -77,6 +80,8 @@ class _Shard:
         for group, fields in (("steps", STEP_FIELDS), ("episodes", EPISODE_FIELDS)):
             for name, (dtype, shape) in fields.items():
                 key = f"{group}/{name}"
+                if group == "episodes" and name in OPTIONAL_EPISODE_FIELDS and key not in self.h5:
+                    continue
                 if key not in self.h5:
                     raise ShardError(self.path, f"schema: dataset /{key} is missing")
                 ds = self.h5[key]
@@ -99,7 +104,7 @@ class _Shard:
 
 
 class TrajectoryDataset:
-    """A read-only view of a dataset: steps of all shards concatenated in manifest order."""
+    """A read-only view of a dataset: steps of all shards concatenated in shard-name order (not commit order, which depends on timing)."""
 
     def __init__(self, directory: Path, manifest: Manifest, shards: list[_Shard], skipped: list[ShardError]):
         self.directory = directory
@@ -118,6 +123,7 @@ class TrajectoryDataset:
         self.episode_lengths = cat("length", np.int64)
         self.episode_returns = cat("return", np.float64)
         self.episode_seeds = cat("seed", np.int64)
+        self.episode_epsilons = cat("epsilon", np.float64)
         self.episode_policy_ids = np.concatenate([s.episodes["policy_id"] for s in shards]) if shards else np.zeros(0, str)
         self.episode_starts = (
             np.concatenate([s.episodes["start"] + off for s, off in zip(shards, self._shard_offsets[:-1])]).astype(np.int64)
@@ -145,7 +151,7 @@ class TrajectoryDataset:
         manifest = Manifest.load(directory)
         shards: list[_Shard] = []
         skipped: list[ShardError] = []
-        for entry in manifest.shards:
+        for entry in sorted(manifest.shards, key=lambda e: e.file):  # name order: the same steps whatever the commit order
             try:
                 shards.append(_Shard(directory / entry.file, entry, chunk_cache_mb))
             except ShardError as exc:
@@ -262,6 +268,11 @@ class TrajectoryDataset:
                 **{f"p{q}": float(v) for q, v in zip((5, 25, 50, 75, 95), p)},
             }
 
+        by_epsilon = {}
+        known = ~np.isnan(self.episode_epsilons)
+        for eps in np.unique(self.episode_epsilons[known]):
+            pick = self.episode_epsilons == eps
+            by_epsilon[f"{eps:g}"] = {"episodes": int(pick.sum()), "steps": int(lengths[pick].sum()), **stats(returns[pick])}
         return {
             "path": str(self.directory),
             "episodes": self.num_episodes,
@@ -270,6 +281,7 @@ class TrajectoryDataset:
             "skipped_shards": [str(e) for e in self.skipped],
             "return": stats(returns),
             "length": stats(lengths.astype(np.float64)),
+            "return_by_epsilon": by_epsilon,
             "bytes_on_disk": disk,
             "raw_bytes": raw,
             "compression_ratio": raw / disk if disk else None,

@@ -14,6 +14,8 @@ A shard is one HDF5 file holding whole episodes, steps concatenated:
     /episodes/seed      (E,)            int64   the environment seed of the episode
     /episodes/policy_id (E,)            str
     /episodes/final_obs (E, 3, 72, 128) uint8   the observation after the last step
+    /episodes/epsilon   (E,)            float32 the episode's epsilon (random sub-action rate); optional:
+                                                shards written before it read as NaN
 """
 
 from __future__ import annotations
@@ -42,7 +44,9 @@ EPISODE_FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "seed": (np.dtype(np.int64), ()),
     "policy_id": (h5py.string_dtype("utf-8"), ()),
     "final_obs": (np.dtype(np.uint8), OBS_SHAPE),
+    "epsilon": (np.dtype(np.float32), ()),
 }
+OPTIONAL_EPISODE_FIELDS = {"epsilon": np.nan}  # absent in older shards: read as this value
 
 # Raw bytes per step, for compression ratios.
 STEP_NBYTES = sum(int(np.prod(shape, dtype=np.int64)) * dtype.itemsize for dtype, shape in STEP_FIELDS.values())

@@ -89,9 +89,10 @@ class ShardInfo:
 class EpisodeBuffer:
     """Collects one episode step by step; a shard writer takes it only once it is whole."""
 
-    def __init__(self, seed: int, policy_id: str):
+    def __init__(self, seed: int, policy_id: str, epsilon: float = float("nan")):
         self.seed = int(seed)
         self.policy_id = policy_id
+        self.epsilon = float(epsilon)
         self.obs: list[np.ndarray] = []
         self.actions: list[np.ndarray] = []
         self.rewards: list[float] = []
@@ -207,6 +208,7 @@ class ShardWriter:
             "seed": episode.seed,
             "policy_id": episode.policy_id,
             "final_obs": np.asarray(episode.final_obs, dtype=np.uint8),
+            "epsilon": episode.epsilon,
         }
         e = self.episodes
         for name, value in row.items():

@@ -61,6 +61,8 @@ class RolloutRequest(Strict):
     greedy: bool = False
     temperature: float = Field(1.0, gt=0, le=100)
     epsilon: float = Field(0.0, ge=0, le=1)
+    episode_epsilons: list[Annotated[float, Field(ge=0, le=1)]] = Field(
+        default_factory=list, max_length=16, description="each episode draws its epsilon from these (exclusive with epsilon)")
     codec: Literal["zstd", "lz4", "gzip", "none"] = "zstd"
     shard_steps: int = Field(20_000, ge=16, le=1_000_000, description="a worker starts a new shard after this many steps")
 
@@ -395,6 +397,8 @@ def create_app(settings: Settings) -> FastAPI:
             raise _error(422, "steps", f"at most {settings.max_rollout_steps} steps (settings: max_rollout_steps)")
         if req.workers > settings.max_rollout_workers:
             raise _error(422, "workers", f"at most {settings.max_rollout_workers} workers (settings: max_rollout_workers)")
+        if req.episode_epsilons and req.epsilon:
+            raise _error(422, "episode_epsilons", "give epsilon or episode_epsilons, not both")
         if req.policy != "random" and req.policy not in catalog.registry.names():
             raise _error(422, "policy", f"unknown policy {req.policy!r}; choose one of {', '.join(catalog.registry.names() + ['random'])}")
         out = catalog.dataset_path(req.dataset, exists=False)

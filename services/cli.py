@@ -20,6 +20,8 @@ app.add_typer(dataset_app, name="dataset")
 app.add_typer(appo_app, name="appo")
 models_app = typer.Typer(help="Decision Transformer models the server knows.", no_args_is_help=True)
 app.add_typer(models_app, name="models")
+experiment_app = typer.Typer(help="The Table 6.3 study: data regimes, runs, report (experiments/regimes.toml).", no_args_is_help=True)
+app.add_typer(experiment_app, name="experiment")
 
 
 class Codec(str, Enum):
@@ -36,6 +38,15 @@ class ExportFormat(str, Enum):
 def _message(exc: Exception) -> str:
     """KeyError's str() adds quotes around the message; every other error reads as it is."""
     return str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)
+
+
+def _floats(text: str | None, flag: str) -> tuple[float, ...]:
+    if not text:
+        return ()
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"{flag} takes comma-separated numbers, got {text!r}") from None
 
 
 def _fail(message: str, code: int = 1) -> None:
@@ -70,6 +81,9 @@ def dataset_info(
             f"p5/p25/p50/p75/p95 {r['p5']:.2f}/{r['p25']:.2f}/{r['p50']:.2f}/{r['p75']:.2f}/{r['p95']:.2f}"
         )
         lines.append(f"length       mean {ln['mean']:.1f}  min {ln['min']:.0f}  max {ln['max']:.0f}")
+    for eps, st in summary["return_by_epsilon"].items():
+        lines.append(f"  epsilon {eps:<5s} {st['episodes']:5d} episodes {st['steps']:7d} steps  return mean {st['mean']:.2f}  "
+                     f"std {st['std']:.2f}  p5/p50/p95 {st['p5']:.2f}/{st['p50']:.2f}/{st['p95']:.2f}")
     ratio = summary["compression_ratio"]
     lines.append(
         f"on disk      {summary['bytes_on_disk'] / 1e6:.1f} MB  (raw {summary['raw_bytes'] / 1e6:.1f} MB, "
@@ -132,6 +146,7 @@ def rollout(
     greedy: Annotated[bool, typer.Option(help="argmax sub-actions instead of sampling")] = False,
     temperature: Annotated[float, typer.Option(help="sampling temperature (logits / T)")] = 1.0,
     epsilon: Annotated[float, typer.Option(help="probability of replacing each sub-action by a random one")] = 0.0,
+    episode_epsilons: Annotated[Optional[str], typer.Option(help="per-episode epsilon drawn from these, e.g. 0,0.25,0.5,1")] = None,
     codec: Annotated[Codec, typer.Option(help="observation compression")] = Codec.zstd,
     shard_steps: Annotated[int, typer.Option(help="steps per shard file")] = 20_000,
     address: Annotated[Optional[str], typer.Option(help="join this Ray cluster instead of starting a local one")] = None,
@@ -149,7 +164,8 @@ def rollout(
         config = RolloutConfig(
             out=out, steps=steps, policy=policy, workers=workers, envs_per_worker=envs_per_worker, seed=seed,
             codec=codec.value, shard_steps=shard_steps, address=address,
-            mixing=ActionMixing(greedy=greedy, temperature=temperature, epsilon=epsilon),
+            mixing=ActionMixing(greedy=greedy, temperature=temperature, epsilon=epsilon,
+                                episode_epsilons=_floats(episode_epsilons, "--episode-epsilons")),
         )
         reg = PolicyRegistry(registry)
         if policy != "random":
@@ -356,37 +372,99 @@ def eval_cmd(
         typer.echo(text)
 
 
-@app.command("experiment")
-def experiment(
-    data: Annotated[Path, typer.Option(help="training dataset (expert data)")],
-    out: Annotated[Path, typer.Option(help="experiment directory (runs/, report.md, report.csv, report.png)")],
-    variants: Annotated[str, typer.Option(help="comma-separated: baseline,mat,msat")] = "baseline,mat,msat",
-    pe: Annotated[str, typer.Option(help="comma-separated: standard,none")] = "standard,none",
-    seeds: Annotated[int, typer.Option(help="training seeds per combination")] = 3,
-    preset: Annotated[str, typer.Option(help="tiny, cpu or thesis")] = "cpu",
-    episodes: Annotated[int, typer.Option(help="evaluation episodes per run")] = 100,
-    action_pe: Annotated[bool, typer.Option(help="add Action-PE on MAT")] = True,
-    teacher: Annotated[Optional[str], typer.Option(help="exported APPO policy for the teacher row")] = None,
-    target_rtg: Annotated[Optional[float], typer.Option(help="initial return-to-go (default: the data's best return)")] = None,
-    envs: Annotated[int, typer.Option(help="environments stepped together in evaluation")] = 8,
-    registry: Annotated[Optional[Path], typer.Option(help="policy registry directory (for --teacher)")] = None,
-    report_only: Annotated[bool, typer.Option(help="train nothing: report the runs finished so far")] = False,
+@experiment_app.command("data")
+def experiment_data(
+    regime: Annotated[str, typer.Argument(help="a regime of experiments/regimes.toml: expert, mixed, small")],
+    out: Annotated[Path, typer.Option(help="dataset directory to create")],
+    address: Annotated[Optional[str], typer.Option(help="join this Ray cluster instead of starting a local one")] = None,
+    registry: Annotated[Optional[Path], typer.Option(help="policy registry directory")] = None,
+    recipes: Annotated[Optional[Path], typer.Option(help="recipe file (default experiments/regimes.toml)")] = None,
 ) -> None:
-    """Train and evaluate every combination over seeds; write a Table 6.3-shaped report (resumable)."""
-    from datasets import DatasetError
-    from services.experiment import ExperimentConfig, run
+    """Make a regime's dataset with one command; its manifest records the recipe (same recipe, same manifest hash)."""
+    from datasets import DatasetError, TrajectoryDataset
+    from experiments.recipes import RECIPES
+    from experiments.recipes import regime as find_regime
+    from workers.appo_policy import ActionMixing
+    from workers.policies import PolicyRegistry
+    from workers.rollout import RolloutConfig, run
 
     try:
-        config = ExperimentConfig(data=data, out=out, variants=tuple(variants.split(",")), pes=tuple(pe.split(",")),
-                                  seeds=seeds, preset=preset, episodes=episodes, action_pe=action_pe, teacher=teacher,
-                                  target_rtg=target_rtg, envs=envs, registry=registry, train=not report_only)
-        config.combos()
-        run(config, on_event=lambda msg: typer.echo(msg))
+        r = find_regime(regime, recipes or RECIPES)
+        config = RolloutConfig(out=out, steps=r.steps, policy=r.policy, workers=r.workers, envs_per_worker=r.envs_per_worker,
+                               seed=r.seed, address=address, mixing=ActionMixing(episode_epsilons=r.episode_epsilons),
+                               recipe=r.recipe())
+        reg = PolicyRegistry(registry)
+        if r.policy != "random":
+            reg.card(r.policy)
+        result = run(config, registry=reg)
+        with TrajectoryDataset.open(out) as ds:
+            digest = ds.manifest.sha256()
     except (ValueError, KeyError) as exc:
         _fail(_message(exc), 2)
     except DatasetError as exc:
         _fail(str(exc))
-    typer.echo((out / "report.md").read_text())
+    typer.echo(f"regime {regime}: {result.episodes} episodes, {result.steps} steps -> {out} (manifest sha256 {digest})")
+
+
+def _runner_config(name: str, data: Optional[Path], runs: Optional[Path], results: Path, recipes: Optional[Path], **kw):
+    from experiments.recipes import RECIPES
+    from experiments.recipes import experiment as find_experiment
+    from experiments.runner import RunnerConfig
+
+    plan = find_experiment(name, recipes or RECIPES)
+    return RunnerConfig(plan=plan, data=data, runs_dir=runs or Path("runs") / "experiments" / name,
+                        results_dir=results / name, **kw)
+
+
+@experiment_app.command("run")
+def experiment_run(
+    name: Annotated[str, typer.Argument(help="an experiment of experiments/regimes.toml: expert, mixed, thesis-optim, small")],
+    data: Annotated[Path, typer.Option(help="the regime's dataset (`corridor experiment data REGIME`)")],
+    results: Annotated[Path, typer.Option(help="results root: one JSON per run under <results>/<name>/runs/")] = Path("results"),
+    runs: Annotated[Optional[Path], typer.Option(help="checkpoints (default runs/experiments/<name>; not committed)")] = None,
+    preset: Annotated[str, typer.Option(help="tiny, cpu or thesis")] = "cpu",
+    episodes: Annotated[int, typer.Option(help="paired evaluation episodes per run and target")] = 100,
+    eval_workers: Annotated[int, typer.Option(help="processes playing evaluation episodes")] = 2,
+    envs: Annotated[int, typer.Option(help="environments stepped together per evaluation process")] = 8,
+    teacher: Annotated[Optional[str], typer.Option(help="exported APPO policy for the teacher row ('' for none)")] = "deadly-corridor-appo",
+    registry: Annotated[Optional[Path], typer.Option(help="policy registry directory (for --teacher)")] = None,
+    max_seeds: Annotated[Optional[int], typer.Option(help="run at most this many seeds now")] = None,
+    checkpoint_every: Annotated[float, typer.Option(help="seconds between training checkpoints")] = 300.0,
+    recipes: Annotated[Optional[Path], typer.Option(help="recipe file (default experiments/regimes.toml)")] = None,
+) -> None:
+    """Train and evaluate every run of an experiment (resumable: stopped runs continue, finished ones are kept), then report."""
+    from datasets import DatasetError
+    from experiments.recipes import RECIPES, experiments
+    from experiments.report import write_index
+    from experiments.runner import run
+
+    try:
+        config = _runner_config(name, data, runs, results, recipes, preset=preset, episodes=episodes, eval_workers=eval_workers,
+                                envs=envs, teacher=teacher or None, registry=registry, max_seeds=max_seeds,
+                                checkpoint_every=checkpoint_every)
+        run(config, on_event=lambda msg: typer.echo(msg))
+        write_index(results, experiments(recipes or RECIPES))
+    except (ValueError, KeyError) as exc:
+        _fail(_message(exc), 2)
+    except DatasetError as exc:
+        _fail(str(exc))
+    typer.echo((results / name / "report.md").read_text())
+
+
+@experiment_app.command("report")
+def experiment_report(
+    results: Annotated[Path, typer.Option(help="results root holding <experiment>/runs/*.json")] = Path("results"),
+    recipes: Annotated[Optional[Path], typer.Option(help="recipe file (default experiments/regimes.toml)")] = None,
+) -> None:
+    """Rebuild every experiment's report and results/README.md from the committed result files alone."""
+    from experiments.recipes import RECIPES, experiments
+    from experiments.report import write_index
+
+    try:
+        index = write_index(results, experiments(recipes or RECIPES))
+    except (ValueError, KeyError) as exc:
+        _fail(_message(exc), 2)
+    typer.echo(index.read_text())
 
 
 @app.command("serve")

@@ -32,7 +32,8 @@ def rollout_job(p: dict, report: Callable[[dict], None], stop: Callable[[], bool
     stop_event = threading.Event()
     config = RolloutConfig(out=Path(p["out"]), steps=p["steps"], policy=p["policy"], workers=p["workers"],
                            envs_per_worker=p["envs_per_worker"], seed=p["seed"], codec=p["codec"], shard_steps=p["shard_steps"],
-                           mixing=ActionMixing(greedy=p["greedy"], temperature=p["temperature"], epsilon=p["epsilon"]),
+                           mixing=ActionMixing(greedy=p["greedy"], temperature=p["temperature"], epsilon=p["epsilon"],
+                                                        episode_epsilons=tuple(p.get("episode_epsilons", ()))),
                            address=p.get("ray_address"))
 
     def on_progress(progress) -> None:

@@ -31,12 +31,9 @@ class PolicySource:
         if self.kind == "appo":
             net, _ = PolicyRegistry(Path(self.registry) if self.registry else None).load_net(self.name)
             return BatchedAppoPolicy(net, num_envs, ActionMixing(greedy=self.greedy), seed=seed, policy_id=self.name)
-        from training.policy import DecisionTransformerPolicy
-        from training.train import load_model
+        from training.policy import DecisionTransformerSource
 
-        model, cfg = load_model(Path(self.name) / "model.pt")
-        return DecisionTransformerPolicy(model, num_envs, self.target_rtg, greedy=self.greedy, seed=seed,
-                                         policy_id=f"dt-{cfg.model.variant}-{cfg.model.pe}")
+        return DecisionTransformerSource(self.name, self.target_rtg, self.seed, self.greedy)(num_envs, worker)
 
 
 def resolve(model: str, *, seed: int, greedy: bool, target_rtg: str, registry: Path | None) -> tuple[PolicySource, dict]:

@@ -11,12 +11,14 @@ import pytest
 
 from conftest import REPO, run_cli
 
-PACKAGES = ("datasets", "workers", "training", "services")
-# what each package may import from the project (STYLE.md: services -> training, workers -> datasets)
+PACKAGES = ("datasets", "workers", "training", "experiments", "services")
+# what each package may import from the project (STYLE.md: services -> training, workers -> datasets;
+# the research code in experiments sits beside services, and nothing imports either)
 ALLOWED = {
     "datasets": {"datasets"},
     "workers": {"workers", "datasets"},
     "training": {"training", "datasets"},
+    "experiments": {"experiments", "training", "workers", "datasets"},
     "services": set(PACKAGES),
 }
 DATASETS_THIRD_PARTY = {"numpy", "h5py", "hdf5plugin"}

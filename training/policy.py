@@ -13,7 +13,9 @@ server's per-session state.
 
 from __future__ import annotations
 
+import dataclasses
 from collections import deque
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -78,3 +80,21 @@ class DecisionTransformerPolicy:
         for i in env_indices.tolist():
             self._step[i] += 1
         return out
+
+
+@dataclasses.dataclass(frozen=True)
+class DecisionTransformerSource:
+    """A picklable recipe for a :class:`DecisionTransformerPolicy`: parallel evaluation sends it to
+    worker processes, which load the run's checkpoint there."""
+
+    run_dir: str
+    target_rtg: float
+    seed: int = 0
+    greedy: bool = False
+
+    def __call__(self, num_envs: int, worker: int = 0) -> DecisionTransformerPolicy:
+        from training.train import load_model
+
+        model, cfg = load_model(Path(self.run_dir) / "model.pt")
+        return DecisionTransformerPolicy(model, num_envs, self.target_rtg, greedy=self.greedy, seed=self.seed * 1000 + worker,
+                                         policy_id=f"dt-{cfg.model.variant}-{cfg.model.pe}")

@@ -129,8 +129,16 @@ class ActionMixing:
     """logits are divided by this before sampling"""
     epsilon: float = 0.0
     """probability that each sub-action is replaced by a uniform random one"""
+    episode_epsilons: tuple[float, ...] = ()
+    """if given, each episode draws its epsilon uniformly from these (1.0 = a uniform random episode)"""
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "episode_epsilons", tuple(float(e) for e in self.episode_epsilons))
+        for e in self.episode_epsilons:
+            if not 0.0 <= e <= 1.0:
+                raise ValueError(f"episode epsilons must be in [0, 1], got {e}")
+        if self.episode_epsilons and self.epsilon:
+            raise ValueError("give epsilon or episode epsilons, not both")
         if self.temperature <= 0:
             raise ValueError(f"temperature must be > 0, got {self.temperature}")
         if not 0.0 <= self.epsilon <= 1.0:
@@ -149,9 +157,18 @@ class BatchedAppoPolicy:
         self.hidden = torch.zeros(num_envs, net.rnn_size)
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
+        self._epsilon = np.full(num_envs, mixing.epsilon)
+        # a stream of its own, so per-episode draws leave the action draws as they were
+        self._episode_rng = np.random.default_rng([seed, 1])
 
     def reset(self, env_index: int) -> None:
         self.hidden[env_index].zero_()
+        if self.mixing.episode_epsilons:
+            self._epsilon[env_index] = self._episode_rng.choice(self.mixing.episode_epsilons)
+
+    def episode_epsilon(self, env_index: int) -> float:
+        """The epsilon of the episode now running in this env (recorded in the dataset)."""
+        return float(self._epsilon[env_index])
 
     def observe(self, env_index: int, reward: float) -> None:
         pass
@@ -171,7 +188,8 @@ class BatchedAppoPolicy:
                 dim=1,
             )
         actions = actions.numpy()
-        if self.mixing.epsilon > 0:
-            replace = self.rng.random(actions.shape) < self.mixing.epsilon
+        eps = self._epsilon[idx][:, None]  # (B, 1)
+        if (eps > 0).any():
+            replace = self.rng.random(actions.shape) < eps
             actions = np.where(replace, self.rng.integers(0, ACTION_NVEC, size=actions.shape), actions)
         return actions

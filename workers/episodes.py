@@ -44,6 +44,9 @@ class RandomBatchedPolicy:
     def observe(self, env_index: int, reward: float) -> None:
         pass
 
+    def episode_epsilon(self, env_index: int) -> float:
+        return 1.0  # every sub-action uniformly random
+
 
 def episode_seed(job_seed: int, stream: int, episode: int) -> int:
     """A 32-bit engine seed for the episode-th episode of a stream (a worker), fixed by the job seed."""
@@ -100,7 +103,8 @@ class BatchedEpisodes:
         self._index[i] = k
         self._returns[i] = 0.0
         self._lengths[i] = 0
-        self._buffers[i] = EpisodeBuffer(seed=seed, policy_id=self.policy.policy_id) if self.record else None
+        epsilon = self.policy.episode_epsilon(i) if hasattr(self.policy, "episode_epsilon") else float("nan")
+        self._buffers[i] = EpisodeBuffer(seed=seed, policy_id=self.policy.policy_id, epsilon=epsilon) if self.record else None
 
     @property
     def done(self) -> bool:

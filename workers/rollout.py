@@ -73,6 +73,8 @@ class RolloutConfig:
     """Ray cluster address to join; None starts an embedded local Ray"""
     chunk_steps: int = 64
     """batched env steps per worker call (how often the coordinator hears from a worker)"""
+    recipe: dict | None = None
+    """recorded in the manifest (``extra.recipe``): what regenerates this dataset"""
 
     def __post_init__(self) -> None:
         for name in ("steps", "envs_per_worker", "shard_steps", "chunk_steps"):
@@ -243,6 +245,7 @@ def create_dataset(config: RolloutConfig, spec: PolicySpec) -> DatasetWriter:
             "envs_per_worker": config.envs_per_worker,
         },
         codec=config.codec,
+        extra={"recipe": config.recipe} if config.recipe else None,
     )
 
 

@@ -1,0 +1,227 @@
+"""The Table 6.3 report, built from committed result files alone (no checkpoints, no datasets).
+
+``write_report(results_dir, plan)`` writes ``report.md``, ``report.csv``, ``report.json`` and the
+plots (``report.png`` bars, ``curves.png`` training losses, ``conditioning.png`` achieved return
+against target return-to-go) into ``results/<experiment>/``; ``write_index(results_root)`` writes
+``results/README.md`` with every experiment's tables and the hand-written ``conclusion.md``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from experiments.recipes import ExperimentPlan
+from experiments.runner import BEST, per_seed_returns
+from experiments.stats import bootstrap_mean, paired_difference
+
+LABELS = {("baseline", "standard"): ("Baseline", "PE"), ("baseline", "none"): ("Baseline", "No PE"),
+          ("msat", "standard"): ("M-SAT", "PE"), ("msat", "none"): ("M-SAT", "No PE"),
+          ("mat", "standard"): ("MAT", "PE"), ("mat", "none"): ("MAT", "No PE"),
+          ("mat", "action-fourier"): ("Action PE", "PE"), ("msat", "action-fourier"): ("M-SAT + Action PE", "PE")}
+THESIS = {("Baseline", "PE"): "10.22 ± 3.2", ("Baseline", "No PE"): "3.60 ± 1.5", ("M-SAT", "PE"): "14.88 ± 0.44",
+          ("M-SAT", "No PE"): "16.17 ± 0.33", ("MAT", "PE"): "12.28 ± 3.1", ("MAT", "No PE"): "4.68 ± 2.79",
+          ("Action PE", "PE"): "8.0 ± 2.77"}
+COMPARISONS = ((("msat", "standard"), ("baseline", "standard")), (("mat", "standard"), ("baseline", "standard")),
+               (("msat", "none"), ("baseline", "none")))
+
+
+def load_results(results_dir: Path) -> tuple[dict[tuple[str, str], list[dict]], dict[str, dict]]:
+    runs: dict[tuple[str, str], list[dict]] = {}
+    for path in sorted((results_dir / "runs").glob("*.json")):
+        r = json.loads(path.read_text())
+        runs.setdefault((r["variant"], r["pe"]), []).append(r)
+    reference = {p.stem: json.loads(p.read_text()) for p in sorted((results_dir / "reference").glob("*.json"))}
+    return runs, reference
+
+
+def _row(variant: str, pe: str, results: list[dict], label: str, seeds: int) -> dict:
+    name, column = LABELS.get((variant, pe), (variant, pe))
+    done = [r for r in sorted(results, key=lambda r: r["train_seed"]) if label in r["evaluations"]]
+    per_seed = [float(np.mean(r["evaluations"][label]["returns"])) for r in done]
+    row = {"model": name, "pe": column, "variant": variant, "pe_mode": pe, "seeds_done": len(done), "seeds": seeds,
+           "per_seed": per_seed, "mean": float(np.mean(per_seed)) if per_seed else None,
+           "std": float(np.std(per_seed)) if per_seed else None, "thesis": THESIS.get((name, column)),
+           "vest_rate": float(np.mean([np.mean([o == "vest" for o in r["evaluations"][label]["outcomes"]]) for r in done])) if done else None}
+    if done:
+        ci = bootstrap_mean(per_seed_returns(done, label))
+        row.update(ci_lo=ci["lo"], ci_hi=ci["hi"])
+    return row
+
+
+def _shared(a: list[dict], b: list[dict], label: str) -> tuple[list[list[float]], list[list[float]], list[int]]:
+    sa = {r["train_seed"]: r for r in a if label in r["evaluations"]}
+    sb = {r["train_seed"]: r for r in b if label in r["evaluations"]}
+    seeds = sorted(set(sa) & set(sb))
+    for s in seeds:
+        assert sa[s]["evaluations"][label]["seeds"] == sb[s]["evaluations"][label]["seeds"], "evaluations must share episodes"
+    return [sa[s]["evaluations"][label]["returns"] for s in seeds], [sb[s]["evaluations"][label]["returns"] for s in seeds], seeds
+
+
+def summarise(results_dir: Path, plan: ExperimentPlan) -> dict:
+    runs, reference = load_results(results_dir)
+    labels = [BEST] + [f"{t:g}" for t in plan.extra_targets]
+    tables = {label: [_row(v, pe, runs.get((v, pe), []), label, plan.seeds) for v, pe in plan.combos] for label in labels}
+    comparisons = []
+    for label in labels:
+        for a, b in COMPARISONS:
+            if a in plan.combos and b in plan.combos:
+                ra, rb, seeds = _shared(runs.get(a, []), runs.get(b, []), label)
+                if seeds:
+                    comparisons.append({"target": label, "a": LABELS[a], "b": LABELS[b], "seeds": seeds,
+                                        **paired_difference(ra, rb)})
+    conditioning = {}
+    for variant in ("baseline", "mat", "msat"):
+        r0 = [r for r in runs.get((variant, "standard"), []) if r["train_seed"] == 0]
+        if r0 and len(r0[0]["evaluations"]) > 2:
+            points = sorted((ev["target_rtg"], float(np.mean(ev["returns"]))) for ev in r0[0]["evaluations"].values())
+            conditioning[LABELS[(variant, "standard")][0]] = points
+    some = next((r for rs in runs.values() for r in rs), None)
+    return {"experiment": plan.name, "about": plan.about, "regime": plan.regime, "tables": tables, "comparisons": comparisons,
+            "conditioning": conditioning, "reference": {k: {"return_mean": v["return_mean"], "return_std": v["return_std"],
+                                                            "vest_rate": v["vest_rate"], "policy_id": v["policy_id"],
+                                                            "episodes": v["episodes"]} for k, v in reference.items()},
+            "dataset": some["dataset"] if some else (next(iter(reference.values()))["dataset"] if reference else None),
+            "preset": some["preset"] if some else None, "overrides": dict(plan.overrides),
+            "episodes": some["evaluations"][BEST]["episodes"] if some and BEST in some["evaluations"] else None,
+            "machines": sorted({f"{r['machine']['cpu']} ({r['precision']})" for rs in runs.values() for r in rs if r.get("machine")})}
+
+
+def _cell(row: dict) -> str:
+    if row["mean"] is None:
+        return "—"
+    text = f"{row['mean']:.2f} ± {row['std']:.2f}"
+    if row["seeds_done"] < row["seeds"]:
+        text += f" [{row['seeds_done']} of {row['seeds']} seeds]"
+    return text
+
+
+def markdown(summary: dict) -> str:
+    ds = summary["dataset"] or {}
+    lines = [f"## Experiment `{summary['experiment']}` (regime `{summary['regime']}`)", ""]
+    if summary["about"]:
+        lines += [summary["about"], ""]
+    lines.append(f"Preset `{summary['preset']}`{', overrides ' + json.dumps(summary['overrides']) if summary['overrides'] else ''}; "
+                 f"{summary['episodes']} paired evaluation episodes per run; data: {ds.get('steps')} steps, {ds.get('episodes')} episodes, "
+                 f"best return {ds.get('best_return', float('nan')):.2f}, manifest `{str(ds.get('manifest_sha256'))[:16]}…`. "
+                 f"Machines: {', '.join(summary['machines']) or '—'}.")
+    for label, rows in summary["tables"].items():
+        target = "the data's best return" if label == BEST else label
+        lines += ["", f"**Target return-to-go: {target}.** Mean ± std over seeds of each run's average return (SF units); "
+                  "95% bootstrap interval over seeds × episodes; thesis Table 6.3 beside.", "",
+                  "| Model | PE | return | 95% CI | vest | thesis |", "|---|---|---|---|---|---|"]
+        for r in rows:
+            ci = f"[{r['ci_lo']:.2f}, {r['ci_hi']:.2f}]" if r["mean"] is not None else "—"
+            vest = f"{r['vest_rate']:.0%}" if r["vest_rate"] is not None else "—"
+            lines.append(f"| {r['model']} | {r['pe']} | {_cell(r)} | {ci} | {vest} | {r['thesis'] or ''} |")
+        for key, name in (("teacher", "Teacher (APPO)"), ("random", "Random")):
+            ref = summary["reference"].get(key)
+            if ref:
+                lines.append(f"| {name} | | {ref['return_mean']:.2f} ± {ref['return_std']:.2f} (over episodes) | | {ref['vest_rate']:.0%} | |")
+    if summary["comparisons"]:
+        lines += ["", "**Paired comparisons** on shared (seed, episode) pairs: difference of means, 95% bootstrap interval, "
+                  "sign-flip permutation p.", "", "| target | comparison | seeds | difference | 95% CI | p |", "|---|---|---|---|---|---|"]
+        for c in summary["comparisons"]:
+            lines.append(f"| {c['target']} | {' '.join(c['a'])} − {' '.join(c['b'])} | {len(c['seeds'])} | {c['diff']:+.2f} | "
+                         f"[{c['lo']:+.2f}, {c['hi']:+.2f}] | {c['p']:.3g} |")
+    if summary["conditioning"]:
+        lines += ["", "**Return conditioning** (seed 0, PE): achieved return at each target return-to-go.", "",
+                  "| Model | " + " | ".join(f"{t:.2f}" for t, _ in next(iter(summary['conditioning'].values()))) + " |",
+                  "|---|" + "---|" * len(next(iter(summary["conditioning"].values())))]
+        for model, points in summary["conditioning"].items():
+            lines.append(f"| {model} | " + " | ".join(f"{v:.2f}" for _, v in points) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(results_dir: Path, plan: ExperimentPlan) -> dict:
+    results_dir = Path(results_dir)
+    summary = summarise(results_dir, plan)
+    (results_dir / "report.md").write_text(markdown(summary))
+    (results_dir / "report.json").write_text(json.dumps(summary, indent=1))
+    with open(results_dir / "report.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["target", "model", "pe", "variant", "pe_mode", "mean", "std", "ci_lo", "ci_hi", "seeds_done", "per_seed", "thesis"])
+        for label, rows in summary["tables"].items():
+            for r in rows:
+                w.writerow([label, r["model"], r["pe"], r["variant"], r["pe_mode"], r["mean"], r["std"], r.get("ci_lo"), r.get("ci_hi"),
+                            r["seeds_done"], " ".join(f"{x:.3f}" for x in r["per_seed"]), r["thesis"]])
+        for key, ref in summary["reference"].items():
+            w.writerow(["", key, "", "", "", ref["return_mean"], ref["return_std"], "", "", "", "", ""])
+    _plots(results_dir, summary)
+    return summary
+
+
+def _plots(results_dir: Path, summary: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in summary["tables"][BEST] if r["mean"] is not None]
+    if rows:
+        fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(rows) + 2), 4))
+        ax.bar([f"{r['model']}\n{r['pe']}" for r in rows], [r["mean"] for r in rows], yerr=[r["std"] for r in rows], capsize=4)
+        for key, style in (("teacher", ("tab:green", "--")), ("random", ("tab:red", ":"))):
+            if key in summary["reference"]:
+                ax.axhline(summary["reference"][key]["return_mean"], color=style[0], linestyle=style[1], label=key)
+        ax.set_ylabel("evaluation return (SF units)")
+        ax.set_title(f"{summary['experiment']}: target = data's best return")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(results_dir / "report.png", dpi=100)
+        plt.close(fig)
+    runs, _ = load_results(results_dir)
+    if runs:
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for (variant, pe), rs in runs.items():
+            for r in rs:
+                steps, losses = zip(*r["curve"])
+                ax.plot(steps, losses, lw=0.8, label=f"{' '.join(LABELS.get((variant, pe), (variant, pe)))} s{r['train_seed']}")
+        ax.set_xlabel("optimizer step")
+        ax.set_ylabel("action loss (sum of 4 cross-entropies)")
+        ax.set_title(f"{summary['experiment']}: training curves")
+        ax.legend(fontsize=6, ncol=2)
+        fig.tight_layout()
+        fig.savefig(results_dir / "curves.png", dpi=100)
+        plt.close(fig)
+    if summary["conditioning"]:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for model, points in summary["conditioning"].items():
+            ax.plot(*zip(*points), marker="o", label=model)
+        lim = max(t for pts in summary["conditioning"].values() for t, _ in pts)
+        ax.plot([0, lim], [0, lim], color="grey", lw=0.6, linestyle=":", label="achieved = target")
+        ax.set_xlabel("target return-to-go")
+        ax.set_ylabel("achieved return")
+        ax.set_title(f"{summary['experiment']}: return conditioning (seed 0, PE)")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(results_dir / "conditioning.png", dpi=100)
+        plt.close(fig)
+
+
+def write_index(results_root: Path, plans: dict[str, ExperimentPlan]) -> Path:
+    """results/README.md: every experiment's report that has results, then the conclusion."""
+    results_root = Path(results_root)
+    parts = ["# Results: Table 6.3 and the data regimes", "",
+             "Generated by `corridor experiment report` from the result files in this folder (one JSON per run, "
+             "`<experiment>/runs/`); checkpoints and datasets are not committed. Regenerate a dataset with "
+             "`corridor experiment data REGIME --out DIR` (the recipe is in `experiments/regimes.toml` and in each "
+             "result's `dataset.recipe`; the manifest hash identifies it).", ""]
+    for name, plan in plans.items():
+        d = results_root / name
+        if (d / "runs").is_dir() or (d / "reference").is_dir():
+            write_report(d, plan)
+            parts.append((d / "report.md").read_text())
+            for png in ("report.png", "curves.png", "conditioning.png"):
+                if (d / png).is_file():
+                    parts.append(f"![{name} {png[:-4]}]({name}/{png})")
+            parts.append("")
+    conclusion = results_root / "conclusion.md"
+    if conclusion.is_file():
+        parts.append(conclusion.read_text())
+    out = results_root / "README.md"
+    out.write_text("\n".join(parts) + "\n")
+    return out

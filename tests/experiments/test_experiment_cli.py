@@ -1,0 +1,112 @@
+"""`corridor experiment data | run | report` at tiny size, with a recipe file of the test's own."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from conftest import run_cli
+
+RECIPES = """
+[regimes.tinymix]
+policy = "tiny-expert"
+steps = 400
+workers = 0
+envs_per_worker = 2
+seed = 5
+episode_epsilons = [0.0, 1.0]
+
+[experiments.tiny]
+regime = "tinymix"
+combos = ["baseline/standard", "msat/standard"]
+seeds = 2
+extra_targets = [3.0]
+conditioning_targets = [0.5]
+"""
+
+
+@pytest.fixture(scope="module")
+def recipes(tmp_path_factory):
+    path = tmp_path_factory.mktemp("recipes") / "regimes.toml"
+    path.write_text(RECIPES)
+    return path
+
+
+@pytest.fixture(scope="module")
+def regime_data(tmp_path_factory, recipes, policy_registry):
+    out = tmp_path_factory.mktemp("regime") / "tinymix"
+    proc = run_cli("experiment", "data", "tinymix", "--out", out, "--recipes", recipes, "--registry", policy_registry)
+    return out, proc.stdout.rsplit("manifest sha256 ", 1)[1].strip(" )\n")
+
+
+def test_a_regime_is_one_command_and_the_same_recipe_gives_the_same_manifest(regime_data, recipes, policy_registry, tmp_path):
+    out, digest = regime_data
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["extra"]["recipe"]["regime"] == "tinymix" and manifest["extra"]["recipe"]["episode_epsilons"] == [0.0, 1.0]
+    info = json.loads(run_cli("dataset", "info", out, "--json").stdout)
+    by_eps = info["return_by_epsilon"]
+    assert set(by_eps) <= {"0", "1"} and sum(v["episodes"] for v in by_eps.values()) == info["episodes"]
+    assert sum(v["steps"] for v in by_eps.values()) == info["steps"]
+    again = run_cli("experiment", "data", "tinymix", "--out", tmp_path / "again", "--recipes", recipes, "--registry", policy_registry)
+    assert again.stdout.rsplit("manifest sha256 ", 1)[1].strip(" )\n") == digest
+    bad = run_cli("experiment", "data", "nope", "--out", tmp_path / "x", "--recipes", recipes, check=False)
+    assert bad.returncode == 2 and "unknown regime 'nope'; regimes are tinymix" in bad.stderr
+
+
+def test_per_episode_epsilon_plays_as_recorded(policy_registry):
+    """Greedy play with episode epsilons {0, 1}: an epsilon-0 episode is the argmax, an epsilon-1 one uniform."""
+    from workers.appo_policy import ActionMixing, BatchedAppoPolicy
+    from workers.policies import PolicyRegistry
+
+    net, _ = PolicyRegistry(policy_registry).load_net("tiny-expert")
+    policy = BatchedAppoPolicy(net, 16, ActionMixing(greedy=True, episode_epsilons=(0.0, 1.0)), seed=3)
+    plain = BatchedAppoPolicy(net, 16, ActionMixing(greedy=True), seed=3)
+    for i in range(16):
+        policy.reset(i)
+        plain.reset(i)
+    eps = np.array([policy.episode_epsilon(i) for i in range(16)])
+    assert set(eps) == {0.0, 1.0}
+    obs = np.random.default_rng(0).integers(0, 256, (16, 3, 72, 128), dtype=np.uint8)
+    differs = np.zeros(16)
+    for _ in range(30):
+        differs += (policy.act(obs, np.arange(16)) != plain.act(obs, np.arange(16))).any(axis=1)
+    assert (differs[eps == 0.0] == 0).all()  # never replaced
+    assert (differs[eps == 1.0] > 15).all()  # uniform sub-actions: the whole action matches the argmax 1 time in 54
+
+
+def test_run_resume_and_report_from_result_files_alone(regime_data, recipes, policy_registry, tmp_path):
+    data, digest = regime_data
+    results, runs = tmp_path / "results", tmp_path / "runs"
+    args = ["experiment", "run", "tiny", "--data", data, "--results", results, "--runs", runs, "--recipes", recipes,
+            "--preset", "tiny", "--episodes", 3, "--envs", 3, "--eval-workers", 1, "--teacher", "tiny-expert",
+            "--registry", policy_registry, "--max-seeds", 1]
+    first = run_cli(*args, timeout=900)
+    assert "baseline__standard__0: training" in first.stdout and "msat__standard__0: target best" in first.stdout
+    r = json.loads((results / "tiny" / "runs" / "msat__standard__0.json").read_text())
+    assert r["dataset"]["manifest_sha256"] == digest and r["dataset"]["recipe"]["regime"] == "tinymix"
+    assert set(r["evaluations"]) == {"best", "3", "0.5"} and r["machine"]["cpu"] and r["precision"] in ("bf16", "fp32")
+    assert len(r["checkpoint_sha256"]) == 64 and r["train_wall_s"] > 0 and r["curve"][-1][0] == r["dataset"]["steps"] // r["config"]["batch_size"]
+    best = r["evaluations"]["best"]
+    assert best["target_rtg"] == pytest.approx(r["dataset"]["best_return"]) and len(best["returns"]) == 3
+    baseline = json.loads((results / "tiny" / "runs" / "baseline__standard__0.json").read_text())
+    assert baseline["evaluations"]["best"]["seeds"] == best["seeds"], "every run plays the same episodes"
+    again = run_cli(*args, timeout=900)
+    assert "training" not in again.stdout and again.stdout.count("already done") == 2
+
+    # the report needs only the result files: remove every checkpoint first
+    for ckpt in runs.rglob("model.pt"):
+        ckpt.unlink()
+    run_cli("experiment", "report", "--results", results, "--recipes", recipes)
+    md = (results / "tiny" / "report.md").read_text()
+    expected = np.mean(best["returns"])
+    assert f"| M-SAT | PE | {expected:.2f} ± 0.00 [1 of 2 seeds]" in md and "(14.88 ± 0.44)" not in md and "14.88 ± 0.44" in md
+    assert "M-SAT PE − Baseline PE" in md and "Teacher (APPO)" in md and "Random" in md
+    with open(results / "tiny" / "report.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert {row["model"] for row in rows} >= {"Baseline", "M-SAT", "teacher", "random"}
+    for png in ("report.png", "curves.png", "conditioning.png"):
+        assert (results / "tiny" / png).read_bytes()[:4] == b"\x89PNG"
+    assert "Experiment `tiny`" in (results / "README.md").read_text()
