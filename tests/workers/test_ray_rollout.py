@@ -44,8 +44,10 @@ def test_same_seed_and_greedy_policy_give_the_same_episodes(tmp_path, policy_reg
     with TrajectoryDataset.open(tmp_path / "a") as ds:
         policy = ds.manifest.policy
         assert policy["id"] == "tiny-expert" and policy["sha256"] == reg.card("tiny-expert")["sha256"]
-        assert policy["mixing"] == {"greedy": True, "temperature": 1.0, "epsilon": 0.0}
+        assert policy["mixing"] == {"greedy": True, "temperature": 1.0, "epsilon": 0.0, "episode_epsilons": []}
         assert set(ds.episode_policy_ids) == {"tiny-expert"}
+        with TrajectoryDataset.open(tmp_path / "b") as other:  # two Ray workers commit in any order: same content hash
+            assert other.manifest.sha256() == ds.manifest.sha256()
     assert verify_dataset(tmp_path / "a").ok
 
 
