@@ -9,19 +9,22 @@ class DatasetError(Exception):
     """Base class: something is wrong with a dataset on disk or with how it is used."""
 
 
-class ManifestError(DatasetError):
+class _FileError(DatasetError):
+    """An error about one file: ``path: reason``. Picklable (``__reduce__``), so a Ray task or a
+    worker process that raises it hands the caller the same error, not Ray's "failed to deserialize"."""
+
+    def __init__(self, path: Path | str, reason: str):
+        self.path = Path(path)
+        self.reason = reason
+        super().__init__(f"{self.path}: {reason}")
+
+    def __reduce__(self):
+        return type(self), (self.path, self.reason)
+
+
+class ManifestError(_FileError):
     """The manifest is missing, unreadable, of an unknown version or inconsistent."""
 
-    def __init__(self, path: Path | str, reason: str):
-        self.path = Path(path)
-        self.reason = reason
-        super().__init__(f"{self.path}: {reason}")
 
-
-class ShardError(DatasetError):
+class ShardError(_FileError):
     """A shard file is missing, truncated, tampered with or does not follow the schema."""
-
-    def __init__(self, path: Path | str, reason: str):
-        self.path = Path(path)
-        self.reason = reason
-        super().__init__(f"{self.path}: {reason}")

@@ -224,3 +224,14 @@ def test_recover_commits_closed_shards_and_drops_open_ones(tmp_path):
         assert ds.num_steps == 12 + 15 and len(ds.episode_lengths) == 5
     _, again = DatasetWriter.recover(directory)
     assert again == []
+
+
+def test_dataset_errors_survive_pickling():
+    """Ray and process pools pickle exceptions: the caller must get the same error back, naming its file."""
+    import pickle
+
+    from datasets import ManifestError, ShardError
+
+    for cls in (ManifestError, ShardError):
+        err = pickle.loads(pickle.dumps(cls("/data/x/shard-000001.h5", "truncated")))
+        assert type(err) is cls and str(err) == "/data/x/shard-000001.h5: truncated" and err.reason == "truncated"
