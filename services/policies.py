@@ -41,6 +41,8 @@ def resolve(model: str, *, seed: int, greedy: bool, target_rtg: str, registry: P
     if model == "random":
         return PolicySource("random", "random", seed), {}
     run_dir = Path(model)
+    if run_dir.name == "model.pt" and run_dir.is_file():  # the checkpoint itself, as a user may pass it
+        run_dir = run_dir.parent
     if (run_dir / "model.pt").is_file():
         from training.train import load_model
 

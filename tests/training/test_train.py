@@ -73,6 +73,8 @@ def test_eval_plays_a_trained_model_the_expert_and_random(expert_data, tmp_path,
         assert result["target_rtg"] == pytest.approx(ds.episode_returns.max())
     assert result["episodes"] == 3 == len(result["returns"]) == len(result["seeds"])
     assert result["variant"] == "msat" and result["return_mean"] == pytest.approx(np.mean(result["returns"]))
+    by_file = json.loads(run_cli("eval", "--model", out / "model.pt", "--episodes", 3, "--envs", 3, "--target-rtg", "auto").stdout)
+    assert by_file["seeds"] == result["seeds"] and by_file["target_rtg"] == result["target_rtg"]
     expert = json.loads(run_cli("eval", "--model", "tiny-expert", "--episodes", 2, "--registry", policy_registry).stdout)
     floor = json.loads(run_cli("eval", "--model", "random", "--episodes", 2).stdout)
     assert expert["policy_id"] == "tiny-expert" and floor["policy_id"] == "random"
