@@ -14,7 +14,6 @@ evaluated on the same seeded episodes, so any two runs compare pair by pair.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import os
@@ -24,6 +23,7 @@ from typing import Callable
 
 import numpy as np
 
+from datasets.writer import sha256_of
 from experiments.recipes import ExperimentPlan
 
 log = logging.getLogger(__name__)
@@ -57,14 +57,6 @@ class RunnerConfig:
 
 def run_name(variant: str, pe: str, seed: int) -> str:
     return f"{variant}__{pe}__{seed}"
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def targets_for(plan: ExperimentPlan, variant: str, pe: str, seed: int, best: float) -> dict[str, float]:
@@ -135,7 +127,7 @@ def run(config: RunnerConfig, on_event: Callable[[str], None] = log.info) -> Non
                         "preset": config.preset, "config": config_to_json(cfg), "dataset": data_facts,
                         "machine": metrics.get("machine"), "precision": metrics.get("precision"),
                         "train_wall_s": metrics.get("wall_s"), "final_loss": metrics.get("loss"),
-                        "checkpoint_sha256": sha256_file(run_dir / "model.pt"),
+                        "checkpoint_sha256": sha256_of(run_dir / "model.pt"),
                         "curve": [[r["step"], round(r["loss"], 5)] for r in curve if r["step"] % CURVE_EVERY == 0 or r is curve[-1]],
                         "evaluations": {},
                     }

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from datasets.schema import ACTION_NVEC
 from training.models import DecisionTransformer
 
 
@@ -69,7 +70,7 @@ class DecisionTransformerPolicy:
             t = torch.tensor([[self._t[i][0]] for i in envs], dtype=torch.int64)  # (b, 1)
             logits = self.model(rtg.to(self.device), None, a.to(self.device), t.to(self.device), inference=True, states=states)
             last = logits[:, -1].float().cpu()  # (b, 11)
-            parts = torch.split(last, (3, 3, 3, 2), dim=-1)
+            parts = torch.split(last, ACTION_NVEC, dim=-1)
             if self.greedy:
                 chosen = torch.stack([p.argmax(-1) for p in parts], -1)
             else:

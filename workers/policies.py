@@ -9,7 +9,6 @@ SHA-256 of ``policy.pt``). Names are validated and never used as raw paths.
 from __future__ import annotations
 
 import datetime
-import hashlib
 import json
 import os
 import re
@@ -19,6 +18,7 @@ from pathlib import Path
 
 import torch
 
+from datasets.writer import sha256_of
 from workers.appo_policy import (
     ActionMixing,
     AppoPolicyNet,
@@ -43,12 +43,7 @@ def check_policy_name(name: str) -> str:
     return name
 
 
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(1 << 20):
-            h.update(chunk)
-    return h.hexdigest()
+sha256_file = sha256_of  # one implementation, in datasets; this name is the registry's
 
 
 class PolicyRegistry:
