@@ -105,6 +105,18 @@ def _profile(model, opt, batch, precision, cfg) -> str:
     return "\n".join(lines)
 
 
+def _result(q, p) -> dict:
+    """The child's figures; a child that died (out of memory, an error) ends the benchmark instead of hanging it."""
+    import queue
+
+    while True:
+        try:
+            return q.get(timeout=5)
+        except queue.Empty:
+            if not p.is_alive():
+                raise SystemExit(f"the measuring process died with exit code {p.exitcode}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", required=True)
@@ -126,7 +138,7 @@ def main() -> None:
             q = ctx.Queue()
             p = ctx.Process(target=_measure, args=(args.data, preset, variant, args.steps, args.bf16, args.profile, q))
             p.start()
-            r = q.get()
+            r = _result(q, p)
             p.join()
             if not printed_machine:
                 m = r["machine"]
