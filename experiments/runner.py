@@ -21,8 +21,6 @@ import time
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
-
 from datasets.writer import sha256_of
 from experiments.recipes import ExperimentPlan
 
@@ -172,7 +170,3 @@ def _reference_rows(config: RunnerConfig, data_facts: dict, on_event) -> None:
 
 def per_seed_returns(results: list[dict], label: str = BEST) -> list[list[float]]:
     return [r["evaluations"][label]["returns"] for r in sorted(results, key=lambda r: r["train_seed"]) if label in r["evaluations"]]
-
-
-def mean_return(result: dict, label: str = BEST) -> float:
-    return float(np.mean(result["evaluations"][label]["returns"]))

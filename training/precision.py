@@ -11,14 +11,11 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import logging
 import platform
 
 import torch
 
 from training.config import BF16_MODES
-
-log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
