@@ -20,7 +20,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from datasets.errors import DatasetError
+from datasets.errors import DatasetError, ShardError
 from datasets.manifest import MANIFEST_NAME, SHARD_NAME_RE, Manifest, ShardEntry, check_shard_name
 from datasets.schema import (
     ACTION_NVEC,
@@ -84,6 +84,20 @@ class ShardInfo:
 
     def entry(self) -> ShardEntry:
         return ShardEntry(self.file, self.steps, self.episodes, self.sha256, self.bytes)
+
+
+def read_closed_shard(path: Path) -> ShardInfo:
+    """The :class:`ShardInfo` of a shard a writer closed (renamed into place) but nobody committed.
+
+    Closed shards are whole: ``close()`` trims every column to whole episodes before the rename."""
+    path = Path(path)
+    try:
+        with h5py.File(path, "r") as h5:
+            lengths = h5["episodes"]["length"][:]
+            returns = tuple(float(r) for r in h5["episodes"]["return"][:])
+    except (OSError, KeyError) as exc:
+        raise ShardError(path, f"closed shard cannot be read ({exc})") from None
+    return ShardInfo(path.name, int(lengths.sum()), len(lengths), sha256_of(path), path.stat().st_size, returns)
 
 
 class EpisodeBuffer:
@@ -304,10 +318,7 @@ class DatasetWriter:
         for path in sorted(directory.glob("shard-*.h5")):
             if path.name in listed or not SHARD_NAME_RE.match(path.name):
                 continue
-            with h5py.File(path, "r") as h5:  # closed shards are whole: close() trims to whole episodes first
-                lengths = h5["episodes"]["length"][:]
-                returns = tuple(float(r) for r in h5["episodes"]["return"][:])
-            info = ShardInfo(path.name, int(lengths.sum()), len(lengths), sha256_of(path), path.stat().st_size, returns)
+            info = read_closed_shard(path)
             writer.commit(info)
             adopted.append(info)
         return writer, adopted

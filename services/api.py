@@ -212,7 +212,7 @@ def create_app(settings: Settings) -> FastAPI:
     async def lifespan(app: FastAPI):
         import torch
 
-        from workers.ray_rollout import ensure_ray
+        from workers.rollout import ensure_ray
 
         if settings.torch_threads:
             torch.set_num_threads(settings.torch_threads)

@@ -1,15 +1,15 @@
-"""Rollouts: workers play whole episodes with a policy and stream them into their own shards.
+"""Running a rollout job: the coordinator of the rollout workers, in this process or on Ray.
 
-:class:`RolloutWorker` is a plain class (stepping E envs with one batched policy call per step,
-writing finished episodes into its own shard files); ``workers.ray_rollout`` makes it a Ray
-actor. The coordinator, :func:`run`, is the only writer of the manifest: it commits each shard
-a worker closes.
+:func:`run` creates the dataset and is the only writer of its manifest: it commits each shard a
+worker closes. ``workers=0`` runs one :class:`~workers.rollout_worker.RolloutWorker` in this
+process; otherwise each worker is a Ray actor, embedded by default (a local ``ray.init`` sized
+to the machine, object store capped, dashboard off) or on the cluster at ``address``.
 
-* Each worker has a fixed quota of steps (``ceil(N / W)``) and a seed stream, so a job seed and
-  a deterministic policy fix the dataset whatever the scheduling. A worker stops once its whole
-  episodes reach the quota; the episodes still in progress then are discarded, never written.
-* A worker that dies loses only its open shard; it is replaced by a new incarnation (a new
-  seed stream and new shard slots) with the rest of its quota.
+* At most one call is in flight per actor; the loop waits with ``ray.wait``.
+* A worker that dies (a Ray error) loses only its open shard. A shard it had closed but not yet
+  reported is read back and committed, so nothing whole is lost. It is replaced by a new
+  incarnation (a new seed stream and new shard slots) with the rest of its quota. Application
+  errors go back to the caller.
 * Cancellation is cooperative: set ``stop`` and every worker closes its open shard with the whole
   episodes it has; they are committed, the episodes in progress are dropped.
 """
@@ -18,169 +18,34 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import os
 import threading
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
-from datasets import DatasetWriter, ShardInfo, ShardWriter
-from datasets.schema import CODECS, DEFAULT_CODEC
-from workers.appo_policy import ActionMixing, BatchedAppoPolicy, load_policy_net
+from datasets import DatasetWriter, ShardInfo
+from datasets.writer import read_closed_shard, remove_temporaries, shard_file_name
 from workers.env import env_manifest
-from workers.episodes import BatchedEpisodes, RandomBatchedPolicy, episode_seed
+from workers.rollout_worker import (
+    PolicySpec,
+    RolloutConfig,
+    RolloutWorker,
+    policy_spec,
+    quotas,
+    slots_of,
+    stream_of,
+    worker_args,
+)
+
+__all__ = ["RolloutConfig", "RolloutProgress", "ensure_ray", "run"]
 
 log = logging.getLogger(__name__)
 
-SLOTS_PER_STREAM = 1000  # shard slot = stream * SLOTS_PER_STREAM + seq
-STREAMS_PER_INCARNATION = 1000  # stream = incarnation * STREAMS_PER_INCARNATION + worker index
-
-
-@dataclasses.dataclass(frozen=True)
-class PolicySpec:
-    """Everything a worker (possibly on another machine) needs to build its policy."""
-
-    name: str  # "random" or an exported policy's name
-    weights: bytes | None = None  # the exported policy.pt, None for random
-    sha256: str | None = None
-    mixing: ActionMixing = ActionMixing()
-
-
-@dataclasses.dataclass(frozen=True)
-class RolloutConfig:
-    out: Path
-    """dataset directory to create (must not hold a dataset yet)"""
-    steps: int
-    """stop once at least this many steps of whole episodes are committed"""
-    policy: str = "random"
-    """'random' or the name of an exported policy in the registry"""
-    workers: int = 2
-    """rollout workers (Ray actors); 0 runs one worker in this process without Ray"""
-    envs_per_worker: int = 4
-    """environments each worker steps together (one batched policy call per step)"""
-    seed: int = 0
-    """job seed: fixes every episode's engine seed and the policy's sampling"""
-    codec: str = DEFAULT_CODEC
-    """observation compression: zstd, lz4, gzip or none"""
-    shard_steps: int = 20_000
-    """a worker closes its shard and opens the next after this many steps"""
-    mixing: ActionMixing = ActionMixing()
-    """sub-optimal mixing knobs (greedy, temperature, epsilon-random sub-actions)"""
-    address: str | None = None
-    """Ray cluster address to join; None starts an embedded local Ray"""
-    chunk_steps: int = 64
-    """batched env steps per worker call (how often the coordinator hears from a worker)"""
-    recipe: dict | None = None
-    """recorded in the manifest (``extra.recipe``): what regenerates this dataset"""
-
-    def __post_init__(self) -> None:
-        for name in ("steps", "envs_per_worker", "shard_steps", "chunk_steps"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
-        if self.workers < 0:
-            raise ValueError(f"workers must be >= 0, got {self.workers}")
-        if self.codec not in CODECS:
-            raise ValueError(f"unknown codec {self.codec!r}; choose one of {', '.join(CODECS)}")
-
-
-@dataclasses.dataclass
-class ChunkReport:
-    shards: list[ShardInfo]  # shards closed during this call, to commit
-    steps_written: int  # whole-episode steps this worker has written in all
-    returns: list[float]  # returns of the episodes written during this call
-    done: bool
-
-
-class RolloutWorker:
-    """Steps ``num_envs`` environments and writes their finished episodes into its own shards."""
-
-    def __init__(
-        self,
-        directory: str,
-        worker_index: int,
-        incarnation: int,
-        policy: PolicySpec,
-        num_envs: int,
-        job_seed: int,
-        quota: int,
-        codec: str,
-        codec_level: int | None,
-        shard_steps: int,
-    ):
-        import torch
-
-        torch.set_num_threads(1)  # one core per worker; the envs are stepped in this thread too
-        self.directory = Path(directory)
-        self.stream = incarnation * STREAMS_PER_INCARNATION + worker_index
-        self.quota = quota
-        self.codec, self.codec_level, self.shard_steps = codec, codec_level, shard_steps
-        policy_seed = int(np.random.SeedSequence([job_seed, self.stream, 1]).generate_state(1)[0])
-        if policy.name == "random":
-            batched = RandomBatchedPolicy(policy_seed)
-        else:
-            net, _ = load_policy_net(policy.weights)
-            batched = BatchedAppoPolicy(net, num_envs, policy.mixing, seed=policy_seed, policy_id=policy.name)
-        self.episodes = BatchedEpisodes(num_envs, batched, lambda k: episode_seed(job_seed, self.stream, k))
-        self._seq = 0
-        self._writer: ShardWriter | None = None
-        self.steps_written = 0
-        self.done = False
-
-    def pid(self) -> int:
-        return os.getpid()
-
-    def _open(self) -> ShardWriter:
-        if self._writer is None:
-            self._writer = ShardWriter(self.directory, self.stream * SLOTS_PER_STREAM + self._seq, self.codec, self.codec_level)
-            self._seq += 1
-        return self._writer
-
-    def _close(self) -> list[ShardInfo]:
-        writer, self._writer = self._writer, None
-        if writer is None:
-            return []
-        if writer.episodes == 0:
-            writer.abort()
-            return []
-        return [writer.close()]
-
-    def run_chunk(self, max_steps: int) -> ChunkReport:
-        shards: list[ShardInfo] = []
-        returns: list[float] = []
-        for _ in range(max_steps):
-            if self.done:
-                break
-            for ep in self.episodes.step():
-                writer = self._open()
-                writer.add_episode(ep.buffer)
-                self.steps_written += ep.length
-                returns.append(ep.episode_return)
-                if self.steps_written >= self.quota:
-                    self.done = True  # the episodes still in progress are discarded
-                    break
-                if writer.steps >= self.shard_steps:
-                    shards += self._close()
-        if self.done:
-            shards += self._close()
-            self.episodes.close()
-        return ChunkReport(shards, self.steps_written, returns, self.done)
-
-    def abort(self) -> None:
-        """An error: drop the open shard (committed shards stand)."""
-        if self._writer is not None:
-            self._writer.abort()
-            self._writer = None
-        self.episodes.close()
-
-    def finish(self) -> list[ShardInfo]:
-        """Cancellation: close the open shard with its whole episodes; drop the ones in progress."""
-        self.done = True
-        shards = self._close()
-        self.episodes.close()
-        return shards
+OBJECT_STORE_BYTES = 256 * 1024**2  # an episode is ~2 MB; the default (30% of RAM) is far too much
+MAX_RESTARTS_PER_WORKER = 3
 
 
 @dataclasses.dataclass
@@ -192,6 +57,8 @@ class RolloutProgress:
     shards: int = 0
     returns: list[float] = dataclasses.field(default_factory=list)
     restarts: int = 0
+    lost_steps: int = 0  # whole-episode steps in the open shards of workers that died
+    adopted_shards: int = 0  # shards a dead worker had closed but not reported, committed by the coordinator
     cancelled: bool = False
     started: float = dataclasses.field(default_factory=time.time)
     worker_pids: dict[int, int] = dataclasses.field(default_factory=dict)
@@ -213,24 +80,11 @@ class RolloutProgress:
             "shards": self.shards,
             "mean_return": None if not self.returns else self.mean_return,
             "restarts": self.restarts,
+            "lost_steps": self.lost_steps,
+            "adopted_shards": self.adopted_shards,
             "cancelled": self.cancelled,
             "steps_per_second": self.steps_per_second,
         }
-
-
-def quotas(steps: int, workers: int) -> list[int]:
-    per = math.ceil(steps / workers)
-    return [per] * workers
-
-
-def policy_spec(config: RolloutConfig, registry=None) -> PolicySpec:
-    if config.policy == "random":
-        return PolicySpec("random", mixing=config.mixing)
-    from workers.policies import PolicyRegistry
-
-    reg = registry if registry is not None else PolicyRegistry()
-    weights = reg.policy_bytes(config.policy)  # raises KeyError naming the known policies
-    return PolicySpec(config.policy, weights, reg.card(config.policy)["sha256"], config.mixing)
 
 
 def create_dataset(config: RolloutConfig, spec: PolicySpec) -> DatasetWriter:
@@ -269,20 +123,13 @@ def run(
             progress.shards += 1
 
     if config.workers == 0:
-        _run_in_process(config, spec, dataset, progress, commit, on_progress, stop)
+        _run_in_process(config, spec, progress, commit, on_progress, stop)
     else:
-        from workers.ray_rollout import run_on_ray
-
-        run_on_ray(config, spec, progress, commit, on_progress, stop)
+        _run_on_ray(config, spec, dataset, progress, commit, on_progress, stop)
     return progress
 
 
-def worker_args(config: RolloutConfig, spec, worker_index: int, incarnation: int, quota: int) -> tuple:
-    return (str(config.out), worker_index, incarnation, spec, config.envs_per_worker, config.seed, quota,
-            config.codec, None, config.shard_steps)
-
-
-def _run_in_process(config, spec, dataset, progress, commit, on_progress, stop) -> None:
+def _run_in_process(config, spec, progress, commit, on_progress, stop) -> None:
     worker = RolloutWorker(*worker_args(config, spec, 0, 0, config.steps))
     progress.worker_pids[0] = os.getpid()
     try:
@@ -300,3 +147,141 @@ def _run_in_process(config, spec, dataset, progress, commit, on_progress, stop) 
     except BaseException:
         worker.abort()
         raise
+
+
+# --- Ray ---------------------------------------------------------------------------------------
+
+
+def ensure_ray(address: str | None = None) -> bool:
+    """Connect to Ray; returns True if this call started it (and so should shut it down)."""
+    import ray
+
+    if ray.is_initialized():
+        return False
+    if address:
+        ray.init(address=address, logging_level=logging.WARNING)
+    else:
+        ray.init(
+            num_cpus=os.cpu_count(),
+            object_store_memory=OBJECT_STORE_BYTES,
+            include_dashboard=False,
+            logging_level=logging.WARNING,
+            log_to_driver=False,
+        )
+    return True
+
+
+@dataclasses.dataclass(eq=False)  # identity: one record per worker index
+class _WorkerState:
+    """What the coordinator knows of one worker index, across its incarnations."""
+
+    index: int
+    quota: int
+    committed: int = 0  # steps committed, all incarnations
+    written: int = 0  # whole-episode steps written, committed or not
+    base: int = 0  # committed steps when the current incarnation started
+    incarnation: int = 0
+    actor: Any = None
+    pid_ref: Any = None
+
+    @property
+    def slots(self) -> range:
+        return slots_of(stream_of(self.index, self.incarnation))
+
+
+def _run_on_ray(config, spec, dataset, progress, commit, on_progress, stop) -> None:
+    import ray
+
+    started = ensure_ray(config.address)
+    cpus = ray.cluster_resources().get("CPU", 1)
+    RemoteWorker = ray.remote(num_cpus=min(1.0, cpus / config.workers), max_restarts=0)(RolloutWorker)
+    spec_ref = ray.put(spec)  # the policy weights travel once per node, not once per actor
+    workers = [_WorkerState(w, q) for w, q in enumerate(quotas(config.steps, config.workers))]
+    in_flight: dict[Any, _WorkerState] = {}
+
+    def start(st: _WorkerState) -> None:
+        st.base = st.committed
+        st.actor = RemoteWorker.remote(*worker_args(config, spec_ref, st.index, st.incarnation, st.quota - st.committed))
+        st.pid_ref = st.actor.pid.remote()
+        in_flight[st.actor.run_chunk.remote(config.chunk_steps)] = st
+
+    def bury(st: _WorkerState, exc: Exception) -> None:
+        """A dead incarnation: commit the shards it closed but did not report, drop its open one."""
+        listed = {s.file for s in dataset.manifest.shards}
+        for slot in st.slots:
+            path = Path(config.out) / shard_file_name(slot)
+            if path.is_file() and path.name not in listed:
+                info = read_closed_shard(path)
+                commit([info])
+                st.committed += info.steps
+                progress.adopted_shards += 1
+                log.warning("committed %s, closed by dead worker %d before it could report it", path.name, st.index)
+        lost = max(st.written - st.committed, 0)
+        log.warning("rollout worker %d died (%s); %d uncommitted steps lost", st.index, type(exc).__name__, lost)
+        progress.steps_written -= lost
+        progress.lost_steps += lost
+        st.written = st.committed
+        for tmp in remove_temporaries(config.out, st.slots):
+            log.warning("removed %s, the open shard of dead worker %d", tmp.name, st.index)
+        for ref, other in list(in_flight.items()):  # drop the other call queued on the dead actor
+            if other is st:
+                in_flight.pop(ref)
+        st.actor = None
+
+    try:
+        for st in workers:
+            start(st)
+        cancelling = False
+        while in_flight:
+            ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=0.5)
+            if stop.is_set() and not cancelling:
+                cancelling = progress.cancelled = True
+                # one finish() per live actor; it runs after the chunk it is busy with
+                for st in set(in_flight.values()):
+                    in_flight[st.actor.finish.remote()] = st
+            for ref in ready:
+                if ref not in in_flight:  # dropped with its dead actor
+                    continue
+                st = in_flight.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except ray.exceptions.RayActorError as exc:
+                    bury(st, exc)
+                    if cancelling or st.committed >= st.quota:
+                        continue
+                    st.incarnation += 1
+                    progress.restarts += 1
+                    if st.incarnation > MAX_RESTARTS_PER_WORKER:
+                        raise RuntimeError(f"rollout worker {st.index} died {st.incarnation} times; giving up") from exc
+                    start(st)
+                    continue
+                if isinstance(result, list):  # finish() after cancellation
+                    shards, done = result, True
+                else:
+                    shards, done = result.shards, result.done
+                    progress.steps_written += st.base + result.steps_written - st.written
+                    st.written = st.base + result.steps_written
+                    progress.returns += result.returns
+                commit(shards)
+                st.committed += sum(s.steps for s in shards)
+                if st.pid_ref is not None:
+                    try:
+                        progress.worker_pids[st.index] = ray.get(st.pid_ref, timeout=5)
+                        st.pid_ref = None
+                    except ray.exceptions.RayError:
+                        pass
+                if on_progress is not None:
+                    on_progress(progress)
+                if not done and not cancelling:
+                    in_flight[st.actor.run_chunk.remote(config.chunk_steps)] = st
+                elif done and st not in in_flight.values():
+                    ray.kill(st.actor)
+                    st.actor = None
+    finally:
+        for st in workers:
+            if st.actor is not None:
+                ray.kill(st.actor)
+            # the killed actors' open shards were never committed: leave no temporary file behind
+            remove_temporaries(config.out, st.slots)
+        if started:
+            ray.shutdown()

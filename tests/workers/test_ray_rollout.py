@@ -5,15 +5,19 @@ from __future__ import annotations
 import os
 import signal
 import threading
+import time
 
 import numpy as np
 import pytest
 import ray
 
 from datasets import TrajectoryDataset, verify_dataset
+from datasets.manifest import Manifest
+from datasets.writer import sha256_of
 from workers.appo_policy import ActionMixing
 from workers.policies import PolicyRegistry
 from workers.rollout import RolloutConfig, run
+from workers.rollout_worker import SLOTS_PER_STREAM, STREAMS_PER_INCARNATION
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -51,24 +55,88 @@ def test_same_seed_and_greedy_policy_give_the_same_episodes(tmp_path, policy_reg
     assert verify_dataset(tmp_path / "a").ok
 
 
+def _committed(directory) -> dict[str, str]:
+    """{shard file: sha256 of its bytes now} of the shards the manifest on disk lists."""
+    return {e.file: sha256_of(directory / e.file) for e in Manifest.load(directory).shards}
+
+
+def _stream_of(file: str) -> int:
+    return int(file.removeprefix("shard-").removesuffix(".h5")) // SLOTS_PER_STREAM
+
+
+def _worker_of(file: str) -> int:
+    return _stream_of(file) % STREAMS_PER_INCARNATION
+
+
 def test_a_killed_actor_loses_only_uncommitted_episodes(tmp_path):
+    out = tmp_path / "d"
+    before_kill = {}
     killed = []
 
     def kill_worker_1(progress):
-        if not killed and 1 in progress.worker_pids and progress.steps_written > 100:
+        # only once both workers have committed shards, so the test can check the other's survive
+        if killed or 1 not in progress.worker_pids:
+            return
+        committed = _committed(out)
+        if {_worker_of(f) for f in committed} == {0, 1}:
+            before_kill.update(committed)
             os.kill(progress.worker_pids[1], signal.SIGKILL)
             killed.append(progress.worker_pids[1])
 
-    result = run(RolloutConfig(out=tmp_path / "d", steps=600, workers=2, envs_per_worker=2, seed=1, shard_steps=100),
+    result = run(RolloutConfig(out=out, steps=1000, workers=2, envs_per_worker=2, seed=1, shard_steps=100),
                  on_progress=kill_worker_1)
-    assert killed and result.restarts >= 1
-    assert result.steps >= 600
-    report = verify_dataset(tmp_path / "d")
+    assert killed and result.restarts == 1
+    assert result.steps >= 1000
+    report = verify_dataset(out)
     assert report.ok, report.problems
-    with TrajectoryDataset.open(tmp_path / "d") as ds:
+    after = _committed(out)
+    assert {_worker_of(f) for f in before_kill} == {0, 1}
+    for file, digest in before_kill.items():  # every shard committed before the kill, byte for byte
+        assert after.get(file) == digest, file
+    assert result.to_json()["lost_steps"] == result.lost_steps >= 0
+    with TrajectoryDataset.open(out) as ds:
         assert ds.num_steps == result.steps and len(set(ds.episode_ids.tolist())) == ds.num_episodes
         # the replacement worker plays new episodes (a new seed stream), never repeats old ones
         assert len(set(ds.episode_seeds.tolist())) == ds.num_episodes
+        assert {_worker_of(f) for f in after} == {0, 1}
+        assert any(_stream_of(f) >= STREAMS_PER_INCARNATION for f in after)  # the replacement's shards
+
+
+def test_a_shard_closed_by_a_dying_worker_before_it_reported_it_is_committed(tmp_path):
+    """A worker reports the shards it closed at the end of a call; one killed in between must not
+    leave a whole shard outside the manifest (the CI failure of an earlier version)."""
+    out = tmp_path / "d"
+    stop_watching = threading.Event()
+    kills = []
+
+    def watch(pids):
+        # kill worker 1 the moment a shard of its appears on disk that the manifest does not list
+        while not stop_watching.is_set() and len(kills) < 2:
+            pid = pids.get(1)
+            manifest = out / "manifest.json"
+            if pid is not None and pid not in kills and manifest.is_file():
+                listed = {e.file for e in Manifest.load(out).shards}
+                closed = [p.name for p in out.glob("shard-*.h5") if _worker_of(p.name) == 1 and p.name not in listed]
+                if closed:
+                    os.kill(pid, signal.SIGKILL)
+                    kills.append(pid)
+            time.sleep(0.005)
+
+    pids: dict[int, int] = {}
+    watcher = threading.Thread(target=watch, args=(pids,), daemon=True)
+    watcher.start()
+    try:
+        # long calls (256 batched steps) and small shards: shards close well before a call reports them
+        result = run(RolloutConfig(out=out, steps=1200, workers=2, envs_per_worker=2, seed=2, shard_steps=40, chunk_steps=256),
+                     on_progress=lambda p: pids.update(p.worker_pids))
+    finally:
+        stop_watching.set()
+        watcher.join()
+    assert kills and result.restarts == len(kills)
+    assert result.adopted_shards >= 1
+    report = verify_dataset(out)
+    assert report.ok, report.problems
+    assert result.steps >= 1200 and report.steps == result.steps
 
 
 def test_cancel_commits_whole_episodes_only(tmp_path):

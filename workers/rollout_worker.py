@@ -1,0 +1,206 @@
+"""A rollout worker: plays whole episodes with a policy and streams them into its own shards.
+
+:class:`RolloutWorker` is a plain class (stepping E envs with one batched policy call per step,
+writing finished episodes into its own shard files). ``workers.rollout`` is the coordinator that
+runs workers in this process or as Ray actors and commits what they close; this module never
+imports it.
+
+* Each worker has a fixed quota of steps (``ceil(N / W)``) and a seed stream, so a job seed and
+  a deterministic policy fix the dataset whatever the scheduling. A worker stops once its whole
+  episodes reach the quota; the episodes still in progress then are discarded, never written.
+* A worker incarnation owns one stream (:func:`stream_of`) and that stream's shard slots
+  (:func:`slots_of`): file names and episode ids never collide, across workers or restarts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from datasets import ShardInfo, ShardWriter
+from datasets.schema import CODECS, DEFAULT_CODEC
+from workers.appo_policy import ActionMixing, BatchedAppoPolicy, load_policy_net
+from workers.episodes import BatchedEpisodes, RandomBatchedPolicy, episode_seed
+
+SLOTS_PER_STREAM = 1000  # shard slot = stream * SLOTS_PER_STREAM + seq
+STREAMS_PER_INCARNATION = 1000  # stream = incarnation * STREAMS_PER_INCARNATION + worker index
+
+
+def stream_of(worker_index: int, incarnation: int) -> int:
+    """The seed stream of one incarnation of one worker (a replacement gets a new one)."""
+    return incarnation * STREAMS_PER_INCARNATION + worker_index
+
+
+def slots_of(stream: int) -> range:
+    """The shard slots a stream may write (its shard files are ``shard_file_name(slot)``)."""
+    return range(stream * SLOTS_PER_STREAM, (stream + 1) * SLOTS_PER_STREAM)
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicySpec:
+    """Everything a worker (possibly on another machine) needs to build its policy."""
+
+    name: str  # "random" or an exported policy's name
+    weights: bytes | None = None  # the exported policy.pt, None for random
+    sha256: str | None = None
+    mixing: ActionMixing = ActionMixing()
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+    out: Path
+    """dataset directory to create (must not hold a dataset yet)"""
+    steps: int
+    """stop once at least this many steps of whole episodes are committed"""
+    policy: str = "random"
+    """'random' or the name of an exported policy in the registry"""
+    workers: int = 2
+    """rollout workers (Ray actors); 0 runs one worker in this process without Ray"""
+    envs_per_worker: int = 4
+    """environments each worker steps together (one batched policy call per step)"""
+    seed: int = 0
+    """job seed: fixes every episode's engine seed and the policy's sampling"""
+    codec: str = DEFAULT_CODEC
+    """observation compression: zstd, lz4, gzip or none"""
+    shard_steps: int = 20_000
+    """a worker closes its shard and opens the next after this many steps"""
+    mixing: ActionMixing = ActionMixing()
+    """sub-optimal mixing knobs (greedy, temperature, epsilon-random sub-actions)"""
+    address: str | None = None
+    """Ray cluster address to join; None starts an embedded local Ray"""
+    chunk_steps: int = 64
+    """batched env steps per worker call (how often the coordinator hears from a worker)"""
+    recipe: dict | None = None
+    """recorded in the manifest (``extra.recipe``): what regenerates this dataset"""
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "envs_per_worker", "shard_steps", "chunk_steps"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
+        if self.workers < 0:
+            raise ValueError(f"workers must be >= 0, got {self.workers}")
+        if self.codec not in CODECS:
+            raise ValueError(f"unknown codec {self.codec!r}; choose one of {', '.join(CODECS)}")
+
+
+@dataclasses.dataclass
+class ChunkReport:
+    shards: list[ShardInfo]  # shards closed during this call, to commit
+    steps_written: int  # whole-episode steps this worker has written in all
+    returns: list[float]  # returns of the episodes written during this call
+    done: bool
+
+
+class RolloutWorker:
+    """Steps ``num_envs`` environments and writes their finished episodes into its own shards."""
+
+    def __init__(
+        self,
+        directory: str,
+        worker_index: int,
+        incarnation: int,
+        policy: PolicySpec,
+        num_envs: int,
+        job_seed: int,
+        quota: int,
+        codec: str,
+        codec_level: int | None,
+        shard_steps: int,
+    ):
+        import torch
+
+        torch.set_num_threads(1)  # one core per worker; the envs are stepped in this thread too
+        self.directory = Path(directory)
+        self.stream = stream_of(worker_index, incarnation)
+        self.quota = quota
+        self.codec, self.codec_level, self.shard_steps = codec, codec_level, shard_steps
+        policy_seed = int(np.random.SeedSequence([job_seed, self.stream, 1]).generate_state(1)[0])
+        if policy.name == "random":
+            batched = RandomBatchedPolicy(policy_seed)
+        else:
+            net, _ = load_policy_net(policy.weights)
+            batched = BatchedAppoPolicy(net, num_envs, policy.mixing, seed=policy_seed, policy_id=policy.name)
+        self.episodes = BatchedEpisodes(num_envs, batched, lambda k: episode_seed(job_seed, self.stream, k))
+        self._seq = 0
+        self._writer: ShardWriter | None = None
+        self.steps_written = 0
+        self.done = False
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def _open(self) -> ShardWriter:
+        if self._writer is None:
+            self._writer = ShardWriter(self.directory, slots_of(self.stream)[self._seq], self.codec, self.codec_level)
+            self._seq += 1
+        return self._writer
+
+    def _close(self) -> list[ShardInfo]:
+        writer, self._writer = self._writer, None
+        if writer is None:
+            return []
+        if writer.episodes == 0:
+            writer.abort()
+            return []
+        return [writer.close()]
+
+    def run_chunk(self, max_steps: int) -> ChunkReport:
+        shards: list[ShardInfo] = []
+        returns: list[float] = []
+        for _ in range(max_steps):
+            if self.done:
+                break
+            for ep in self.episodes.step():
+                writer = self._open()
+                writer.add_episode(ep.buffer)
+                self.steps_written += ep.length
+                returns.append(ep.episode_return)
+                if self.steps_written >= self.quota:
+                    self.done = True  # the episodes still in progress are discarded
+                    break
+                if writer.steps >= self.shard_steps:
+                    shards += self._close()
+        if self.done:
+            shards += self._close()
+            self.episodes.close()
+        return ChunkReport(shards, self.steps_written, returns, self.done)
+
+    def abort(self) -> None:
+        """An error: drop the open shard (committed shards stand)."""
+        if self._writer is not None:
+            self._writer.abort()
+            self._writer = None
+        self.episodes.close()
+
+    def finish(self) -> list[ShardInfo]:
+        """Cancellation: close the open shard with its whole episodes; drop the ones in progress."""
+        self.done = True
+        shards = self._close()
+        self.episodes.close()
+        return shards
+
+
+def quotas(steps: int, workers: int) -> list[int]:
+    per = math.ceil(steps / workers)
+    return [per] * workers
+
+
+def policy_spec(config: RolloutConfig, registry=None) -> PolicySpec:
+    if config.policy == "random":
+        return PolicySpec("random", mixing=config.mixing)
+    from workers.policies import PolicyRegistry
+
+    reg = registry if registry is not None else PolicyRegistry()
+    weights = reg.policy_bytes(config.policy)  # raises KeyError naming the known policies
+    return PolicySpec(config.policy, weights, reg.card(config.policy)["sha256"], config.mixing)
+
+
+def worker_args(config: RolloutConfig, spec, worker_index: int, incarnation: int, quota: int) -> tuple:
+    return (str(config.out), worker_index, incarnation, spec, config.envs_per_worker, config.seed, quota,
+            config.codec, None, config.shard_steps)
+
+
