@@ -122,7 +122,10 @@ class Manifest:
             raise ManifestError(
                 path, f"unknown format version {version!r}; this corridor reads versions {list(SUPPORTED_VERSIONS)}"
             )
-        shards = [ShardEntry.from_json(s, path) for s in obj.get("shards", [])]
+        listed = obj.get("shards", [])
+        if not isinstance(listed, list):
+            raise ManifestError(path, f"malformed manifest: 'shards' must be a list of shard entries, got {type(listed).__name__}")
+        shards = [ShardEntry.from_json(s, path) for s in listed]
         seen: set[str] = set()
         for s in shards:
             if s.file in seen:

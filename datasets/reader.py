@@ -4,6 +4,9 @@ Only shards listed in the manifest are read; leftover temporary files are ignore
 opened with mode ``"r"``, so no reader ever modifies written data. A shard that is missing, the
 wrong size or not the HDF5 the manifest describes raises :class:`ShardError` naming it; with
 ``strict=False`` such shards are skipped (and listed in ``skipped``) and the others stay readable.
+``verify_checksums=True`` also checks each shard's SHA-256 against the manifest when it is opened
+(it reads every byte once). An HDF5 error while reading data later (a shard altered in place, a
+failing compression filter) is a :class:`ShardError` naming the shard, the rows and the dataset.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import numpy as np
 from datasets.errors import ShardError
 from datasets.manifest import Manifest, ShardEntry
 from datasets.schema import EPISODE_FIELDS, OPTIONAL_EPISODE_FIELDS, STEP_FIELDS, STEP_NBYTES
+from datasets.writer import sha256_of
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +53,7 @@ class Episode:
 class _Shard:
     """One open shard file and its episode table."""
 
-    def __init__(self, path: Path, entry: ShardEntry, chunk_cache_mb: int):
+    def __init__(self, path: Path, entry: ShardEntry, chunk_cache_mb: int, verify_checksum: bool = False):
         self.path = path
         self.entry = entry
         if not path.is_file():
@@ -57,6 +61,11 @@ class _Shard:
         size = path.stat().st_size
         if size != entry.bytes:
             raise ShardError(path, f"truncated or altered: {size} bytes on disk, the manifest says {entry.bytes}")
+        if verify_checksum:
+            digest = sha256_of(path)
+            if digest != entry.sha256:
+                raise ShardError(path, f"checksum mismatch: sha256 {digest[:16]}…, the manifest says {entry.sha256[:16]}… "
+                                       "(altered after it was written)")
         try:
             self.h5 = h5py.File(path, "r", rdcc_nbytes=chunk_cache_mb << 20, rdcc_nslots=10007)
         except OSError as exc:
@@ -98,6 +107,17 @@ class _Shard:
             raise ShardError(
                 self.path, f"holds {n} steps / {e} episodes, the manifest says {self.entry.steps} / {self.entry.episodes}"
             )
+
+    def column(self, field: str, rows: slice | int = slice(None)) -> np.ndarray:
+        """Rows of ``/steps/<field>`` (or ``/episodes/final_obs``); HDF5 errors become ShardError."""
+        key = "episodes/final_obs" if field == "final_obs" else f"steps/{field}"
+        try:
+            return self.h5[key][rows]
+        except (OSError, KeyError, ValueError) as exc:  # h5py: "Can't read data (filter returned failure)"
+            where = f"rows {rows.start or 0}..{rows.stop}" if isinstance(rows, slice) else f"row {rows}"
+            raise ShardError(self.path, f"cannot read /{key} {where} of dataset {self.path.parent} ({exc}); "
+                                        "the shard was altered or damaged after it was written: "
+                                        "run `corridor dataset verify`") from None
 
     def close(self) -> None:
         self.h5.close()
@@ -146,14 +166,15 @@ class TrajectoryDataset:
         return rtg, timesteps
 
     @classmethod
-    def open(cls, directory: Path | str, *, strict: bool = True, chunk_cache_mb: int = DEFAULT_CHUNK_CACHE_MB) -> "TrajectoryDataset":
+    def open(cls, directory: Path | str, *, strict: bool = True, chunk_cache_mb: int = DEFAULT_CHUNK_CACHE_MB,
+             verify_checksums: bool = False) -> "TrajectoryDataset":
         directory = Path(directory)
         manifest = Manifest.load(directory)
         shards: list[_Shard] = []
         skipped: list[ShardError] = []
         for entry in sorted(manifest.shards, key=lambda e: e.file):  # name order: the same steps whatever the commit order
             try:
-                shards.append(_Shard(directory / entry.file, entry, chunk_cache_mb))
+                shards.append(_Shard(directory / entry.file, entry, chunk_cache_mb, verify_checksums))
             except ShardError as exc:
                 if strict:
                     for s in shards:
@@ -177,13 +198,12 @@ class TrajectoryDataset:
             if name == "obs":
                 hwc = np.empty((self.num_steps, shape[1], shape[2], shape[0]), dtype)  # (N, H, W, C)
                 for shard, off in zip(self.shards, self._shard_offsets[:-1]):
-                    column = shard.h5["steps/obs"]
-                    for a in range(0, len(column), 4096):  # a slab at a time: no second full-size copy
-                        slab = column[a : a + 4096]
+                    for a in range(0, len(shard.reward), 4096):  # a slab at a time: no second full-size copy
+                        slab = shard.column("obs", slice(a, a + 4096))
                         hwc[off + a : off + a + len(slab)] = slab.transpose(0, 2, 3, 1)
                 self._memory[name] = hwc.transpose(0, 3, 1, 2)  # (N, C, H, W) view, channels-last strides
             else:
-                self._memory[name] = np.concatenate([s.h5[f"steps/{name}"][()] for s in self.shards]) if self.shards else np.zeros((0, *shape), dtype)
+                self._memory[name] = np.concatenate([s.column(name) for s in self.shards]) if self.shards else np.zeros((0, *shape), dtype)
         return self
 
     @property
@@ -211,7 +231,7 @@ class TrajectoryDataset:
             off, end = self._shard_offsets[i], self._shard_offsets[i + 1]
             take = min(stop, end)
             if take > pos:
-                parts.append(self.shards[i].h5[f"steps/{field}"][pos - off : take - off])
+                parts.append(self.shards[i].column(field, slice(int(pos - off), int(take - off))))
             pos = take
             i += 1
         if len(parts) == 1:
@@ -240,7 +260,7 @@ class TrajectoryDataset:
             rewards=self.read("reward", a, b),
             terminated=self.read("terminated", a, b),
             truncated=self.read("truncated", a, b),
-            final_obs=self.shards[shard_index].h5["episodes/final_obs"][local],
+            final_obs=self.shards[shard_index].column("final_obs", local),
         )
 
     def iter_episodes(self) -> Iterator[Episode]:

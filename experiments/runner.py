@@ -85,7 +85,7 @@ def run(config: RunnerConfig, on_event: Callable[[str], None] = log.info) -> Non
     from workers.evaluation import evaluate_parallel
 
     plan = config.plan
-    with TrajectoryDataset.open(config.data) as dataset:
+    with TrajectoryDataset.open(config.data, verify_checksums=True) as dataset:
         manifest_hash = dataset.manifest.sha256()
         recipe = dataset.manifest.extra.get("recipe")
         if recipe and recipe.get("regime") != plan.regime:

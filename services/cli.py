@@ -296,6 +296,7 @@ def train_dt(
     checkpoint_every: Annotated[float, typer.Option(help="seconds of wall time between checkpoints (0: epoch ends only)")] = 300.0,
     eval_episodes: Annotated[int, typer.Option(help="episodes played after each epoch (0: none)")] = 10,
     eval_envs: Annotated[int, typer.Option(help="environments stepped together in the per-epoch evaluation")] = 4,
+    verify_checksums: Annotated[bool, typer.Option(help="check every shard's SHA-256 against the manifest before training")] = True,
 ) -> None:
     """Train a Decision Transformer (baseline, MAT or M-SAT) on a dataset."""
     from datasets import DatasetError, TrajectoryDataset
@@ -307,7 +308,7 @@ def train_dt(
                      max_timesteps=max_timesteps, sampler_mode=sampler_mode, device=device, bf16=bf16)
     try:
         config = preset_config(preset, variant=variant, pe=pe, seed=seed, **overrides)
-        with TrajectoryDataset.open(data) as dataset:
+        with TrajectoryDataset.open(data, verify_checksums=verify_checksums) as dataset:
             evaluate_epoch = _epoch_evaluator(eval_episodes, eval_envs, float(dataset.episode_returns.max()), seed) if eval_episodes else None
             metrics = run(config, dataset, out, resume=resume, evaluate=evaluate_epoch,
                           checkpoint_every=checkpoint_every, handle_signals=True)

@@ -55,7 +55,7 @@ def training_job(p: dict, report: Callable[[dict], None], stop: Callable[[], boo
     if p.get("threads"):
         torch.set_num_threads(p["threads"])
     config = preset_config(p["preset"], variant=p["variant"], pe=p["pe"], seed=p["seed"], **p["overrides"])
-    with TrajectoryDataset.open(Path(p["data"])) as dataset:
+    with TrajectoryDataset.open(Path(p["data"]), verify_checksums=True) as dataset:
         metrics = run(config, dataset, Path(p["out"]), progress=False, on_step=report, stop=stop)
     return {"metrics": metrics, "config": config_to_json(config), "model": p["name"], "stopped": bool(metrics.get("stopped"))}
 

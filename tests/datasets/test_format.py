@@ -235,3 +235,51 @@ def test_dataset_errors_survive_pickling():
     for cls in (ManifestError, ShardError):
         err = pickle.loads(pickle.dumps(cls("/data/x/shard-000001.h5", "truncated")))
         assert type(err) is cls and str(err) == "/data/x/shard-000001.h5: truncated" and err.reason == "truncated"
+
+
+def _overwrite_inside_an_obs_chunk(shard):
+    """Damage compressed frame data in place: same size, the episode table untouched."""
+    with h5py.File(shard, "r") as f:
+        info = f["steps/obs"].id.get_chunk_info(0)
+    with open(shard, "r+b") as f:
+        f.seek(info.byte_offset)  # the compressed frame's header: the filter must fail
+        f.write(bytes(range(64)))
+
+
+def test_a_shard_damaged_in_place_is_a_shard_error_naming_it_and_the_dataset(dataset_copy):
+    bad = _shard(dataset_copy, 0)
+    size = bad.stat().st_size
+    _overwrite_inside_an_obs_chunk(bad)
+    assert bad.stat().st_size == size
+    with TrajectoryDataset.open(dataset_copy) as ds:  # size and episode table still match: opening passes
+        assert ds.summary()["episodes"] > 0
+        with pytest.raises(ShardError, match=rf"{bad.name}: cannot read /steps/obs rows 0\.\.") as exc:
+            ds.load_into_memory()
+        assert str(dataset_copy) in str(exc.value) and "corridor dataset verify" in str(exc.value)
+        with pytest.raises(ShardError, match=bad.name):
+            ds.episode(0)
+    with pytest.raises(ShardError, match=f"{bad.name}: checksum mismatch"):  # what train does on open
+        TrajectoryDataset.open(dataset_copy, verify_checksums=True)
+    proc = run_cli("train", "--data", dataset_copy, "--out", dataset_copy.parent / "run", "--preset", "tiny", check=False)
+    assert proc.returncode == 1 and f"{bad.name}: checksum mismatch" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
+    proc = run_cli("train", "--data", dataset_copy, "--out", dataset_copy.parent / "run2", "--preset", "tiny",
+                   "--no-verify-checksums", check=False)
+    assert proc.returncode == 1 and f"{bad.name}: cannot read /steps/obs" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("shards", [None, 3, "shard-000000.h5", [1]])
+def test_a_manifest_with_malformed_shards_is_a_manifest_error_and_one_cli_line(dataset_copy, shards):
+    path = dataset_copy / "manifest.json"
+    obj = json.loads(path.read_text())
+    obj["shards"] = shards
+    path.write_text(json.dumps(obj))
+    with pytest.raises(ManifestError, match="malformed") as exc:
+        TrajectoryDataset.open(dataset_copy)
+    assert exc.value.path == path
+    for command in (["dataset", "verify", dataset_copy], ["dataset", "info", dataset_copy],
+                    ["train", "--data", dataset_copy, "--out", dataset_copy.parent / "r", "--preset", "tiny"]):
+        proc = run_cli(*command, check=False)
+        assert proc.returncode == 1, (command, proc.stderr)
+        assert "Traceback" not in proc.stderr and "manifest.json: malformed" in proc.stderr, (command, proc.stderr)
