@@ -26,6 +26,11 @@ def check_name(kind: str, name: str) -> str:
     return name
 
 
+def _dataset_name(data: dict) -> str:
+    """The training data's name in a run's data.json (older runs recorded a path)."""
+    return data.get("dataset") or Path(data.get("path", "?")).name
+
+
 class Catalog:
     def __init__(self, home: Path, registry: Path | None = None):
         from workers.policies import PolicyRegistry
@@ -112,7 +117,7 @@ class Catalog:
         try:
             _, cfg = load_model(run / "model.pt")
             data = json.loads((run / "data.json").read_text())
-            missing = [k for k in ("path", "episodes", "steps", "return") if k not in data]
+            missing = [k for k in ("episodes", "steps", "return") if k not in data]
         except FileNotFoundError as exc:
             raise ValueError(f"{exc.filename}: not found; give a run directory written by `corridor train`") from None
         if missing:
@@ -126,8 +131,8 @@ class Catalog:
             if (run / f).is_file():
                 shutil.copy(run / f, staging / f)
         staging.rename(self.models_dir / name)
-        self.register_run(name, variant=cfg.model.variant, pe=cfg.model.pe, seed=cfg.seed, dataset=data["path"],
-                          imported_from=str(run))
+        self.register_run(name, variant=cfg.model.variant, pe=cfg.model.pe, seed=cfg.seed, dataset=_dataset_name(data),
+                          imported_from=run.resolve().name)  # a name, never a path of this machine
         return cfg
 
     def latest(self, variant: str) -> str | None:

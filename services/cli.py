@@ -249,10 +249,8 @@ def appo_export(
     """Export a checkpoint as a policy (weights + config + card, no optimizer state) and evaluate it."""
     from workers.policies import PolicyRegistry, export_checkpoint
 
-    command = "corridor " + " ".join(sys.argv[1:])
     try:
-        card = export_checkpoint(checkpoint, name, registry=PolicyRegistry(registry), command=command,
-                                 episodes=episodes, seed=seed, num_envs=envs)
+        card = export_checkpoint(checkpoint, name, registry=PolicyRegistry(registry), episodes=episodes, seed=seed, num_envs=envs)
     except (ValueError, FileExistsError, FileNotFoundError) as exc:
         _fail(str(exc), 2)
     ev = card["evaluation"]

@@ -51,7 +51,7 @@ def resolve(model: str, *, seed: int, greedy: bool, target_rtg: str, registry: P
         if target_rtg == "auto":
             data = json.loads((run_dir / "data.json").read_text())
             target = float(data["return"]["max"])
-            extra["target_rtg_source"] = f"max episode return of the training data {data['path']}"
+            extra["target_rtg_source"] = f"max episode return of the training data {data.get('dataset') or Path(data.get('path', '?')).name}"
         else:
             target = float(target_rtg)
         extra["target_rtg"] = target

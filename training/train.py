@@ -194,7 +194,7 @@ def run(
         raise FileExistsError(f"{ckpt_path} already exists; pass --resume to continue it or choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     summary = dataset.summary()
-    (out / "data.json").write_text(json.dumps({"path": summary["path"], "episodes": summary["episodes"], "steps": summary["steps"],
+    (out / "data.json").write_text(json.dumps({"dataset": dataset.directory.name, "episodes": summary["episodes"], "steps": summary["steps"],
                                                "return": summary["return"], "policy": summary["provenance"]["policy"],
                                                "manifest_sha256": dataset.manifest.sha256()}, indent=2))
     schedule = _Schedule.of(config, dataset.num_steps)

@@ -105,7 +105,6 @@ def export_checkpoint(
     name: str,
     *,
     registry: PolicyRegistry,
-    command: str,
     episodes: int = 50,
     seed: int = 0,
     num_envs: int = 8,
@@ -143,8 +142,8 @@ def export_checkpoint(
             "train_step": meta["train_step"],
             "source_checkpoint": checkpoint.name,
             "evaluation": {**result.to_json(), "actions": "sampled (temperature 1), as Sample Factory plays"},
-            "command": command,
-            "training": {"sample_factory_command_line": sf_config.get("command_line"), "seed": sf_config.get("seed"),
+            "command": export_command(checkpoint, sf_config, name, episodes, seed, num_envs),
+            "training": {"sample_factory_command_line": portable_command_line(sf_config), "seed": sf_config.get("seed"),
                          "num_workers": sf_config.get("num_workers"), "num_envs_per_worker": sf_config.get("num_envs_per_worker"),
                          "batch_size": sf_config.get("batch_size"), "rollout": sf_config.get("rollout")},
             "sha256": sha256_file(staging / "policy.pt"),
@@ -160,6 +159,34 @@ def export_checkpoint(
         shutil.rmtree(staging, ignore_errors=True)
         raise
     return card
+
+
+TRAIN_DIR = "$TRAIN_DIR"  # how a card names Sample Factory's train_dir: never a path of the machine that trained
+
+
+def portable_checkpoint(checkpoint: Path, sf_config: dict) -> str:
+    """The checkpoint as ``$TRAIN_DIR/<experiment>/checkpoint_p0/<file>``, or just its file name."""
+    train_dir = sf_config.get("train_dir")
+    if train_dir:
+        try:
+            return f"{TRAIN_DIR}/{Path(checkpoint).resolve().relative_to(Path(train_dir).resolve()).as_posix()}"
+        except ValueError:
+            pass
+    return Path(checkpoint).name
+
+
+def portable_command_line(sf_config: dict) -> str | None:
+    """Sample Factory's command line with its train_dir written as ``$TRAIN_DIR``."""
+    line, train_dir = sf_config.get("command_line"), sf_config.get("train_dir")
+    if not line or not train_dir:
+        return line
+    return line.replace(f"--train_dir={train_dir}", f"--train_dir={TRAIN_DIR}")
+
+
+def export_command(checkpoint: Path, sf_config: dict, name: str, episodes: int, seed: int, num_envs: int) -> str:
+    """The ``corridor appo export`` command that makes this card, with no machine's paths in it."""
+    return (f"corridor appo export {portable_checkpoint(checkpoint, sf_config)} --name {name} --episodes {episodes} "
+            f"--seed {seed} --envs {num_envs}")
 
 
 def render_card(card: dict) -> str:
@@ -178,7 +205,8 @@ APPO policy for `{card['env_id']}` (Sample Factory 2.1.1, exported without optim
 | source checkpoint | `{card['source_checkpoint']}` |
 | policy.pt SHA-256 | `{card['sha256']}` |
 
-Trained by Sample Factory with `{card['training']['sample_factory_command_line']}`; exported by:
+Trained by Sample Factory with `{card['training']['sample_factory_command_line']}`
+(`$TRAIN_DIR`: Sample Factory's train_dir); exported by:
 
 ```
 {card['command']}

@@ -40,6 +40,12 @@ def test_tiny_model_learns_the_expert_beyond_the_majority_class(expert_data, tmp
     acc, majority = np.mean(result["accuracy"]), np.mean(result["majority"])
     assert metrics["loss"] < 3.0
     assert acc > majority + 0.08, (result, metrics)
+    # provenance names the data, never a path of this machine
+    data = json.loads((tmp_path / "run" / "data.json").read_text())
+    assert data["dataset"] == "train" and len(data["manifest_sha256"]) == 64
+    for record in ("data.json", "metrics.json"):
+        assert str(tmp_path) not in (tmp_path / "run" / record).read_text()
+        assert str(expert_data) not in (tmp_path / "run" / record).read_text()
 
 
 def test_resume_refuses_another_config_and_continues_the_same(expert_data, tmp_path):

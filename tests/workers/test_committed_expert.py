@@ -21,3 +21,13 @@ def test_the_committed_expert_is_what_its_card_says():
     # episodes fails for a broken network, a wrong observation pipeline or the wrong weights.
     assert result.mean > 12.0, result.returns
     assert np.mean([o == "vest" for o in result.outcomes]) >= 0.5
+
+
+def test_the_committed_expert_card_names_no_path_of_the_machine_that_made_it():
+    reg = PolicyRegistry()
+    card = reg.card(EXPERT)
+    text = (reg.root / EXPERT / "card.json").read_text() + (reg.root / EXPERT / "card.md").read_text()
+    for word in text.replace("=", " ").replace("`", " ").replace('"', " ").split():
+        assert not word.startswith("/"), word  # $TRAIN_DIR stands for Sample Factory's train_dir
+    assert card["command"].startswith(f"corridor appo export $TRAIN_DIR/deadly_corridor_appo/checkpoint_p0/{card['source_checkpoint']}")
+    assert "--train_dir=$TRAIN_DIR" in card["training"]["sample_factory_command_line"]
