@@ -8,7 +8,9 @@ Layout written (Minari 0.5.x, ``data_format: hdf5``)::
 
 Observations have T+1 rows (the final observation appended), as Minari expects. They are
 gzip-compressed because a reader of Minari's files loads only h5py's built-in filters. The spaces
-are serialised in Minari's JSON form here, so this module needs neither minari nor gymnasium.
+are serialised in Minari's JSON form here, so this module needs neither minari nor gymnasium. The
+caller passes the environment's ``env_spec`` (gymnasium's ``EnvSpec.to_json()``; datasets does not
+know the environment's code), so ``recover_environment()`` can build it.
 """
 
 from __future__ import annotations
@@ -45,8 +47,11 @@ def _tuple_json() -> dict:
     }
 
 
-def export_minari(dataset: TrajectoryDataset, root: Path | str, dataset_id: str, *, gzip_level: int = 1) -> Path:
-    """Write ``dataset`` under ``root/dataset_id/data``; returns that data directory."""
+def export_minari(dataset: TrajectoryDataset, root: Path | str, dataset_id: str, *, env_spec: str | None = None,
+                  gzip_level: int = 1) -> Path:
+    """Write ``dataset`` under ``root/dataset_id/data``; returns that data directory.
+
+    ``env_spec``: the JSON of the gymnasium ``EnvSpec`` that made the data (Minari's ``env_spec``)."""
     if not DATASET_ID_RE.match(dataset_id):
         raise DatasetError(
             f"invalid Minari dataset id {dataset_id!r}: expected '[namespace/]name-v<version>' "
@@ -83,7 +88,8 @@ def export_minari(dataset: TrajectoryDataset, root: Path | str, dataset_id: str,
         "action_space": json.dumps(_tuple_json()),
         "algorithm_name": str(dataset.manifest.policy.get("id", "unknown")),
         "dataset_size": round((data_dir / "main_data.hdf5").stat().st_size / 1e6, 1),
-        "corridor_provenance": {"source": str(dataset.directory), "env": dataset.manifest.env, "policy": dataset.manifest.policy},
+        **({"env_spec": env_spec} if env_spec is not None else {}),
+        "corridor_provenance": {"source": dataset.directory.name, "manifest_sha256": dataset.manifest.sha256(), "env": dataset.manifest.env, "policy": dataset.manifest.policy},
     }
     (data_dir / "metadata.json").write_text(json.dumps(metadata))
     return data_dir

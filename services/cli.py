@@ -126,10 +126,13 @@ def dataset_export(
     """Write the dataset in another library's format (Minari's HDF5 layout)."""
     from datasets import DatasetError, TrajectoryDataset
     from datasets.minari_export import export_minari
+    from workers.env import gym_env_spec
 
     try:
         with TrajectoryDataset.open(directory) as ds:
-            path = export_minari(ds, out, dataset_id)
+            if ds.manifest.env.get("id") != gym_env_spec()["id"]:
+                _fail(f"{directory}: made in env {ds.manifest.env.get('id')!r}; this corridor exports {gym_env_spec()['id']!r} only")
+            path = export_minari(ds, out, dataset_id, env_spec=json.dumps(gym_env_spec()))
     except DatasetError as exc:
         _fail(str(exc))
     typer.echo(f"exported to {path}  (load with MINARI_DATASETS_PATH={out} minari.load_dataset({dataset_id!r}))")

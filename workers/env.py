@@ -21,6 +21,7 @@ Two deliberate differences from Sample Factory, neither touching frames or rewar
 from __future__ import annotations
 
 import importlib.resources
+import json
 from pathlib import Path
 
 import cv2
@@ -156,6 +157,11 @@ def env_manifest() -> dict:
         "action_nvec": list(ACTION_NVEC),
         "buttons": list(BUTTONS),
     }
+
+
+def gym_env_spec() -> dict:
+    """gymnasium's EnvSpec of the environment, as a JSON object (Minari's ``env_spec``)."""
+    return json.loads(gym.spec(ENV_ID).to_json())
 
 
 if ENV_ID not in gym.registry:  # the entry point normally registers it on `import gymnasium`

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import gymnasium as gym
 import numpy as np
 
@@ -28,6 +30,20 @@ def test_export_loads_with_minari(random_dataset, tmp_path, monkeypatch):
             assert np.allclose(theirs.rewards, ours.rewards)
             assert np.array_equal(theirs.terminations, ours.terminated)
             assert np.array_equal(theirs.truncations, ours.truncated)
+    # the env_spec travels with the data: Minari rebuilds the very environment that made it
+    env = md.recover_environment()
+    try:
+        assert env.spec.id == "corridor/DeadlyCorridor-v0"
+        assert env.unwrapped.spec.entry_point == "workers.env:DeadlyCorridorEnv"
+        with TrajectoryDataset.open(random_dataset) as ds:
+            first = ds.episode(0)
+        obs, _ = env.reset(seed=first.seed)
+        assert np.array_equal(obs, first.obs[0])  # same engine seed, same first frame
+        assert env.action_space == md.action_space
+    finally:
+        env.close()
+    metadata = json.loads((root / "corridor/deadly-corridor-random-v0/data/metadata.json").read_text())
+    assert str(random_dataset.parent) not in json.dumps(metadata)  # no path of this machine
 
 
 def test_export_refuses_path_like_ids(random_dataset, tmp_path):
