@@ -10,16 +10,18 @@ from gymnasium.utils.env_checker import check_env
 from workers.env import BUTTONS, ENV_ID, DeadlyCorridorEnv, action_to_buttons
 
 
-def _rollout(env, seed: int, actions) -> tuple[list[np.ndarray], list[float]]:
+def _rollout(env, seed: int, actions) -> tuple[list[np.ndarray], list[float], list[tuple[bool, bool]]]:
+    """Frames, rewards and (terminated, truncated) of each step, until the episode ends."""
     obs, _ = env.reset(seed=seed)
-    frames, rewards = [np.asarray(obs)], []
+    frames, rewards, flags = [np.asarray(obs)], [], []
     for a in actions:
         obs, r, terminated, truncated, _ = env.step(a)
         frames.append(np.asarray(obs))
         rewards.append(r)
+        flags.append((bool(terminated), bool(truncated)))
         if terminated or truncated:
             break
-    return frames, rewards
+    return frames, rewards, flags
 
 
 def _actions(n: int, seed: int) -> list[tuple[int, ...]]:
@@ -47,19 +49,19 @@ def test_button_mapping():
 def test_same_seed_same_episode_even_on_a_used_env():
     actions = _actions(200, seed=1)
     env = DeadlyCorridorEnv()
-    f1, r1 = _rollout(env, 11, actions)
+    f1, r1, _ = _rollout(env, 11, actions)
     _rollout(env, 12, actions)  # something else in between
-    f2, r2 = _rollout(env, 11, actions)
+    f2, r2, _ = _rollout(env, 11, actions)
     env.close()
     fresh = DeadlyCorridorEnv()
-    f3, r3 = _rollout(fresh, 11, actions)
+    f3, r3, _ = _rollout(fresh, 11, actions)
     fresh.close()
     assert len(f1) > 20
     assert r1 == r2 == r3
     assert all(np.array_equal(a, b) and np.array_equal(a, c) for a, b, c in zip(f1, f2, f3))
     # and a different seed gives a different episode
     other = DeadlyCorridorEnv()
-    f4, r4 = _rollout(other, 99, actions)
+    f4, r4, _ = _rollout(other, 99, actions)
     other.close()
     assert r4 != r1 or any(not np.array_equal(a, b) for a, b in zip(f1, f4))
 
@@ -72,14 +74,38 @@ def _sample_factory_env():
     return make_doom_env_from_spec(doom_env_by_name("doom_deadly_corridor"), "doom_deadly_corridor", cfg, None)
 
 
-@pytest.mark.parametrize("seed", [0, 3])  # a 34-step and a 300-step episode
-def test_pixel_for_pixel_equal_to_sample_factory(seed):
-    actions = _actions(300, seed=seed)
+def _expert_actions(seed: int) -> list[tuple[int, ...]]:
+    """The committed expert's greedy actions in one episode that reaches the vest."""
+    from workers.appo_policy import ActionMixing, BatchedAppoPolicy
+    from workers.policies import PolicyRegistry
+
+    net, _ = PolicyRegistry().load_net("deadly-corridor-appo")
+    policy = BatchedAppoPolicy(net, 1, ActionMixing(greedy=True), seed=0, policy_id="expert")
+    env = DeadlyCorridorEnv()
+    obs, _ = env.reset(seed=seed)
+    policy.reset(0)
+    actions, info, done = [], {}, False
+    while not done:
+        a = tuple(int(x) for x in policy.act(np.asarray(obs)[None], np.array([0]))[0])
+        obs, r, terminated, truncated, info = env.step(a)
+        policy.observe(0, r)
+        actions.append(a)
+        done = terminated or truncated
+    env.close()
+    assert info["outcome"] == "vest", info
+    return actions
+
+
+# Every way an episode ends: random play killed after 34 steps (seed 0), random play surviving to
+# the 525-step timeout (seed 4), and the expert reaching the vest.
+@pytest.mark.parametrize("seed,ending", [(0, "death"), (4, "timeout"), (1, "vest")])
+def test_pixel_for_pixel_equal_to_sample_factory(seed, ending):
+    actions = _expert_actions(seed) if ending == "vest" else _actions(600, seed=seed)
     sf_env = _sample_factory_env()
-    sf_frames, sf_rewards = _rollout(sf_env, seed, actions)
+    sf_frames, sf_rewards, sf_flags = _rollout(sf_env, seed, actions)
     sf_env.close()
     env = DeadlyCorridorEnv()
-    frames, rewards = _rollout(env, seed, actions)
+    frames, rewards, flags = _rollout(env, seed, actions)
     env.close()
     assert len(frames) == len(sf_frames) > 20
     for t, (a, b) in enumerate(zip(frames, sf_frames)):
@@ -87,6 +113,16 @@ def test_pixel_for_pixel_equal_to_sample_factory(seed):
         assert np.array_equal(a, b), f"frame {t} differs in {(a != b).sum()} values"
     assert rewards == pytest.approx(sf_rewards, abs=1e-9)
     assert any(r != 0 for r in rewards)
+    # terminated/truncated at every step: the same, but for the one documented difference: Sample
+    # Factory reports every end as terminated, we report the timeout as truncated (gymnasium's meaning)
+    assert flags[:-1] == sf_flags[:-1] and not any(any(f) for f in flags[:-1])
+    assert sf_flags[-1] == (True, False)
+    expected_end = {"death": (True, False), "vest": (True, False), "timeout": (False, True)}[ending]
+    assert flags[-1] == expected_end
+    if ending == "timeout":
+        assert len(rewards) == 525
+    if ending == "vest":
+        assert sum(rewards) > 10  # the vest's +1000 (x0.01) dominates
 
 
 def test_episode_end_outcome_and_flags():
