@@ -29,12 +29,6 @@ LAUNCHER = DEPLOY / "ray-cluster.yaml"
 K8S_VERSION = "1.32"
 BUILTIN_KINDS = {"Deployment", "Service", "PersistentVolumeClaim", "Secret"}
 RAY_KINDS = {"RayCluster", "RayJob"}
-# The server's settings as documented (used when services.settings cannot be imported).
-DOCUMENTED_SETTINGS = {
-    "CORRIDOR_HOST", "CORRIDOR_PORT", "CORRIDOR_HOME", "CORRIDOR_DATABASE_URL", "CORRIDOR_RAY_ADDRESS",
-    "CORRIDOR_TOKENS", "CORRIDOR_POLICY_REGISTRY", "CORRIDOR_SESSION_TTL_S", "CORRIDOR_MAX_BODY_BYTES",
-    "CORRIDOR_MAX_RUNNING_JOBS",
-}
 RAY_CLIENT_PORT = 10001
 DATA_MOUNT = "/data"
 
@@ -151,13 +145,59 @@ def parse_corridor(argv: list[str]):
 
 
 def settings_env_names() -> set[str]:
-    """Environment variable names of services.settings.Settings, or skip (with the reason)."""
-    try:
-        from services.settings import Settings
-    except ImportError as exc:
-        pytest.skip(f"services.settings.Settings is not importable ({exc}); env names were checked against the documented list only")
+    """Environment variable names of services.settings.Settings, derived from the class."""
+    from services.settings import Settings
+
     prefix = Settings.model_config.get("env_prefix", "")
     return {(prefix + (field.alias or name)).upper() for name, field in Settings.model_fields.items()}
+
+
+def readme_settings() -> set[str]:
+    """The CORRIDOR_ names in the README's settings table (the rows after "Settings (")."""
+    lines = (REPO / "README.md").read_text().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("Settings ("))
+    rows = []
+    for line in lines[start + 1:]:
+        if line.startswith("|"):
+            rows.append(line)
+        elif rows:
+            break
+    return set(re.findall(r"CORRIDOR_[A-Z0-9_]+", "\n".join(rows)))
+
+
+def _corridor_argvs(line: str) -> list[list[str]]:
+    """The `corridor ...` argv in one shell line (inside `ray job submit -- ...` or a quoted
+    `ray exec '...'` too), up to a `|`, `&&`, `;` or `||`."""
+    try:
+        tokens = shlex.split(line, comments=True)
+    except ValueError:  # not shell (an unbalanced quote in prose)
+        return []
+    for i, token in enumerate(tokens):
+        if " " in token and token.startswith("corridor "):
+            return _corridor_argvs(token)
+        if token == "corridor" and i + 1 < len(tokens) and re.fullmatch(r"[a-z]+", tokens[i + 1]):
+            argv = ["corridor"]
+            for t in tokens[i + 1:]:
+                if t in ("|", "&&", ";", "||"):
+                    break
+                argv.append(t)
+            return [argv]
+    return []
+
+
+def corridor_commands_in(markdown: str) -> list[list[str]]:
+    """Every `corridor ...` command line in a Markdown text, line continuations joined: all of
+    those in fenced blocks, and those in inline code that have options (prose also names a
+    command in inline code, e.g. "`corridor serve` runs everything")."""
+    blocks = re.findall(r"```[a-z]*\n(.*?)```", markdown, flags=re.S)
+    inline = re.findall(r"(?<!`)`([^`]+)`(?!`)", re.sub(r"```.*?```", "", markdown, flags=re.S))
+    commands = []
+    for chunk in blocks:
+        for line in chunk.replace("\\\n", " ").splitlines():
+            commands += _corridor_argvs(line)
+    for chunk in inline:
+        commands += [argv for argv in _corridor_argvs(chunk.replace("\n", " ")) if any(t.startswith("--") for t in argv)]
+    return commands
 
 
 # ----------------------------------------------------------------------------- YAML and schemas
@@ -400,7 +440,32 @@ def test_api_env_names_are_documented_settings():
     names = set(env_of(api_container()))
     assert names, "the API container sets no environment"
     assert all(n.startswith("CORRIDOR_") for n in names), f"not CORRIDOR_ settings: {sorted(n for n in names if not n.startswith('CORRIDOR_'))}"
-    assert names <= DOCUMENTED_SETTINGS, f"not server settings: {sorted(names - DOCUMENTED_SETTINGS)}"
+    documented = readme_settings()
+    assert names <= documented, f"not in the README's settings table: {sorted(names - documented)}"
+
+
+def test_the_readme_settings_table_is_the_settings_class():
+    documented, fields = readme_settings(), settings_env_names()
+    assert documented == fields, (f"documented but not settings: {sorted(documented - fields)}; "
+                                  f"settings the README does not document: {sorted(fields - documented)}")
+
+
+def test_every_corridor_command_in_deploy_readme_is_accepted_by_the_cli():
+    commands = corridor_commands_in((DEPLOY / "README.md").read_text())
+    found = {" ".join(argv[:2]) for argv in commands}
+    # the ones the README is known to show: a change that drops them should be noticed
+    assert {"corridor rollout", "corridor train", "corridor dataset"} <= found and len(commands) >= 4, found
+    for argv in commands:
+        parse_corridor(argv)
+
+
+def test_the_command_scanner_finds_continued_quoted_and_inline_commands():
+    text = ("```bash\nray job submit -- \\\n  corridor train --data /d \\\n  --out /o  # note\n"
+            "ray exec c.yaml 'corridor dataset info /d'\n```\n"
+            "Run `docker run img:tag\ncorridor rollout --steps 3 --out /x` or `corridor:cpu`; `corridor serve` serves.\n")
+    assert corridor_commands_in(text) == [["corridor", "train", "--data", "/d", "--out", "/o"],
+                                          ["corridor", "dataset", "info", "/d"],
+                                          ["corridor", "rollout", "--steps", "3", "--out", "/x"]]
 
 
 def test_env_names_are_settings_fields():
