@@ -1,0 +1,212 @@
+"""The app factory: ``create_app(settings)`` builds the services and puts them on ``app.state``, and
+wires the lifespan (Ray, job manager, scheduler), the body-size and metrics middleware, the
+exception handlers and one router per resource."""
+
+import contextlib
+import logging
+import signal
+import time
+from pathlib import Path
+
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from prometheus_client import CollectorRegistry, Histogram
+from prometheus_client.core import GaugeMetricFamily
+
+from services.api import routes
+from services.api.routes.evaluations import evaluation_params
+from services.api.schemas import EvaluationRequest
+from services.catalog import Catalog
+from services.jobs import JobManager
+from services.schedules import Scheduler
+from services.sessions import SessionError, Sessions
+from services.settings import Settings
+from services.store import Store
+
+log = logging.getLogger(__name__)
+
+
+class _Metrics:
+    def __init__(self, app_state):
+        self.registry = CollectorRegistry()
+        self.latency = Histogram("corridor_http_request_duration_seconds", "request latency", ["method", "route", "status"],
+                                 registry=self.registry, buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 1, 5))
+
+        class _State:
+            def collect(self_inner):
+                jobs = GaugeMetricFamily("corridor_jobs", "jobs by kind and state", labels=["kind", "state"])
+                for (kind, state), n in app_state.store.job_counts().items():
+                    jobs.add_metric([kind, state], n)
+                yield jobs
+                sessions = GaugeMetricFamily("corridor_sessions_open", "open inference sessions")
+                sessions.add_metric([], len(app_state.sessions))
+                yield sessions
+
+        self.registry.register(_State())
+
+
+class _Guard:
+    """ASGI middleware: request-body size limit (413 before the body is read) and latency metrics."""
+
+    def __init__(self, app, max_body: int, metrics: _Metrics):
+        self.app, self.max_body, self.metrics = app, max_body, metrics
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        start = time.perf_counter()
+        status = {"code": 500}
+        length = dict(scope["headers"]).get(b"content-length")
+        if length is not None and (not length.isdigit() or int(length) > self.max_body):
+            response = JSONResponse({"detail": _BodyTooLarge(self.max_body).detail}, status_code=413)
+            await response(scope, receive, send)
+            return self._observe(scope, 413, start)
+        seen = {"n": 0}
+
+        async def limited_receive():
+            message = await receive()
+            if message["type"] == "http.request":
+                seen["n"] += len(message.get("body", b""))
+                if seen["n"] > self.max_body:
+                    raise _BodyTooLarge(self.max_body)
+            return message
+
+        async def tracking_send(message):
+            if message["type"] == "http.response.start":
+                status["code"] = message["status"]
+            await send(message)
+
+        await self.app(scope, limited_receive, tracking_send)  # _BodyTooLarge becomes FastAPI's 413 response
+        self._observe(scope, status["code"], start)
+
+    def _observe(self, scope, code: int, start: float) -> None:
+        route = scope.get("route")
+        path = getattr(route, "path", "unmatched")
+        self.metrics.latency.labels(scope["method"], path, str(code)).observe(time.perf_counter() - start)
+
+
+class _BodyTooLarge(HTTPException):
+    """Raised while a body is read; an HTTPException, so FastAPI's body parsing passes it on as 413."""
+
+    def __init__(self, limit: int):
+        super().__init__(413, f"request body larger than {limit} bytes (settings: max_body_bytes)")
+
+
+async def _session_error(request: Request, exc: SessionError):
+    return JSONResponse({"detail": str(exc)}, status_code=exc.status)
+
+
+async def _validation_error(request: Request, exc: RequestValidationError):
+    detail = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in exc.errors()]
+    return JSONResponse({"detail": detail}, status_code=422)
+
+
+def recover_dataset(store: Store, job: dict) -> None:
+    """A rollout whose coordinator is gone: commit its closed shards, drop half-written ones."""
+    # lazy: keeps start-up fast
+    from datasets import DatasetError
+    from datasets.writer import DatasetWriter
+
+    out = Path(job["params"]["out"])
+    if "recovered_shards" in (job["progress"] or {}) or not (out / "manifest.json").is_file():
+        return
+    try:
+        writer, adopted = DatasetWriter.recover(out)
+    except DatasetError as exc:
+        log.error("dataset %s could not be recovered: %s", out.name, exc)
+        return
+    shards = writer.manifest.shards
+    store.update_job(job["id"], progress={**(job["progress"] or {}), "steps": sum(e.steps for e in shards),
+                                          "episodes": sum(e.episodes for e in shards), "shards": len(shards),
+                                          "recovered_shards": len(adopted)})
+    log.warning("dataset %s: recovered, %d closed shard(s) committed", out.name, len(adopted))
+
+
+@contextlib.asynccontextmanager
+async def lifespan(app: FastAPI):
+    import torch
+
+    from workers.rollout import ensure_ray
+
+    settings, store = app.state.settings, app.state.store
+    if settings.torch_threads:
+        torch.set_num_threads(settings.torch_threads)
+    for job in store.mark_interrupted():
+        log.warning("job %s (%s) of a previous server run marked interrupted", job["id"], job["kind"])
+    for job in store.jobs("rollout", state="interrupted", limit=10_000):
+        recover_dataset(store, job)  # its writers died with that server
+    previous = signal.getsignal(signal.SIGTERM)  # ray.init replaces it with sys.exit; uvicorn's shuts down gracefully
+    ray_started = ensure_ray(settings.ray_address)
+    if previous is not None:
+        signal.signal(signal.SIGTERM, previous)
+    app.state.jobs.start()
+    app.state.scheduler.start()
+    app.state.scheduler.every(max(1.0, min(settings.session_ttl_s / 4, 30.0)), app.state.sessions.expire, "expire-sessions")
+    app.state.ready = True
+    try:
+        yield
+    finally:
+        app.state.ready = False
+        app.state.scheduler.shutdown()
+        app.state.sessions.close_all()
+        app.state.jobs.close()
+        if ray_started:
+            import ray
+
+            ray.shutdown()
+
+
+def create_app(settings: Settings) -> FastAPI:
+    app = FastAPI(title="corridor", version="1", lifespan=lifespan,
+                  description="Rollout, training and evaluation jobs, evaluation schedules and action inference for Deadly Corridor.")
+    store = Store(settings.database_path())
+    catalog = Catalog(settings.home, settings.policy_registry)
+
+    def actor_options(kind: str, params: dict) -> dict:
+        return {"num_gpus": settings.training_gpus} if kind == "training" and settings.training_gpus else {}
+
+    def on_success(job: dict, result: dict) -> None:
+        if job["kind"] == "training":  # the model is listed before its job says succeeded
+            req = job["params"]["request"]
+            catalog.register_run(job["params"]["name"], variant=req["variant"], pe=req["pe"], preset=req["preset"],
+                                 seed=req["seed"], dataset=req["dataset"], config=result.get("config"), job=job["id"])
+
+    def on_finished(job: dict, result: dict) -> None:
+        if job["kind"] == "rollout" and job["state"] == "failed" and "process died" in (job["error"] or ""):
+            time.sleep(1.0)  # Ray takes the dead coordinator's worker actors down with it
+            recover_dataset(store, job)
+
+    jobs = JobManager(store, max_running=settings.max_running_jobs, poll_s=settings.job_poll_s,
+                      actor_options=actor_options, on_finished=on_finished, on_success=on_success)
+    sessions = Sessions(catalog, store, ttl_s=settings.session_ttl_s, max_sessions=settings.max_sessions)
+
+    def fire(schedule: dict, slot: float):
+        spec = schedule["spec"]
+        model = spec.get("model") or catalog.latest(spec["latest_variant"])
+        if model is None:
+            return None, None, f"skipped: no trained {spec['latest_variant']} model yet"
+        if store.count_active() >= settings.max_running_jobs + settings.max_queued_jobs:
+            return None, model, "skipped: the job queue was full"
+        params = evaluation_params(settings, catalog, EvaluationRequest(model=model, episodes=spec["episodes"],
+                                                                        target_rtg=spec["target_rtg"], seed=spec["seed"]))
+        return jobs.submit("evaluation", params, schedule_id=schedule["id"]), model, None
+
+    scheduler = Scheduler(store, fire)
+    metrics = _Metrics(type("S", (), {"store": store, "sessions": sessions}))
+    app.state.store, app.state.catalog, app.state.jobs, app.state.scheduler, app.state.sessions = store, catalog, jobs, scheduler, sessions
+    app.state.settings, app.state.metrics, app.state.ready = settings, metrics, False
+    app.add_middleware(_Guard, max_body=settings.max_body_bytes, metrics=metrics)
+
+    app.add_exception_handler(SessionError, _session_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+
+    app.include_router(routes.ops.router)
+    app.include_router(routes.rollouts.router)
+    app.include_router(routes.datasets.router)
+    app.include_router(routes.trainings.router)
+    app.include_router(routes.models.router)
+    app.include_router(routes.evaluations.router)
+    app.include_router(routes.schedules.router)
+    app.include_router(routes.inference.router)
+    return app

@@ -1,0 +1,145 @@
+"""What the routers share: the services on ``app.state`` as ``Annotated`` dependencies, the bearer-token
+scopes (``Read``, ``Write``), the ``JobId`` path type, 4xx helpers, the job queue's admission and
+name reservation, and the list/get/cancel routes every kind of job has."""
+
+import secrets
+import threading
+from typing import Annotated, Callable, Literal, Optional
+
+from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from services.catalog import Catalog
+from services.jobs import JobManager
+from services.schedules import Scheduler
+from services.sessions import Sessions
+from services.settings import Settings
+from services.store import ACTIVE, JOB_STATES, Store
+
+
+# --- the services, built by create_app and kept on app.state -------------------------------------
+async def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+async def get_store(request: Request) -> Store:
+    return request.app.state.store
+
+
+async def get_catalog(request: Request) -> Catalog:
+    return request.app.state.catalog
+
+
+async def get_jobs(request: Request) -> JobManager:
+    return request.app.state.jobs
+
+
+async def get_scheduler(request: Request) -> Scheduler:
+    return request.app.state.scheduler
+
+
+async def get_sessions(request: Request) -> Sessions:
+    return request.app.state.sessions
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+StoreDep = Annotated[Store, Depends(get_store)]
+CatalogDep = Annotated[Catalog, Depends(get_catalog)]
+JobsDep = Annotated[JobManager, Depends(get_jobs)]
+SchedulerDep = Annotated[Scheduler, Depends(get_scheduler)]
+SessionsDep = Annotated[Sessions, Depends(get_sessions)]
+
+
+# --- auth ----------------------------------------------------------------------------------------
+bearer = HTTPBearer(auto_error=False, description="a token from settings (CORRIDOR_TOKENS)")
+
+
+def scope_of(tokens: dict[str, str], credentials: Optional[HTTPAuthorizationCredentials]) -> str:
+    if credentials is None or credentials.scheme.lower() != "bearer":
+        raise HTTPException(401, "missing bearer token: send 'Authorization: Bearer <token>'", headers={"WWW-Authenticate": "Bearer"})
+    for token, scope in tokens.items():
+        if secrets.compare_digest(token.encode(), credentials.credentials.encode()):
+            return scope
+    raise HTTPException(401, "unknown bearer token", headers={"WWW-Authenticate": "Bearer"})
+
+
+def read_scope(settings: SettingsDep, credentials: Annotated[Optional[HTTPAuthorizationCredentials], Depends(bearer)]) -> str:
+    return scope_of(settings.tokens, credentials)
+
+
+def write_scope(settings: SettingsDep, credentials: Annotated[Optional[HTTPAuthorizationCredentials], Depends(bearer)]) -> str:
+    scope = scope_of(settings.tokens, credentials)
+    if scope != "write":
+        raise HTTPException(403, f"this token has scope '{scope}'; this route needs scope 'write'")
+    return scope
+
+
+Read = [Depends(read_scope)]
+Write = [Depends(write_scope)]
+JobId = Annotated[str, Path(pattern=r"^[0-9a-f]{16}$", description="a job id")]
+
+
+# --- errors --------------------------------------------------------------------------------------
+def error(status: int, field: str | None, message: str) -> HTTPException:
+    if field is None:
+        return HTTPException(status, message)
+    return HTTPException(status, [{"loc": ["body", field], "msg": message, "type": "value_error"}])
+
+
+def message(exc: BaseException) -> str:
+    return exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
+
+
+# --- the job queue -------------------------------------------------------------------------------
+_submitting = threading.Lock()  # a name check and the submit that reserves the name happen together
+
+
+def active_names(store: Store, kind: str, key: str) -> set[str]:
+    return {j["params"]["request"][key] for state in ACTIVE for j in store.jobs(kind, state=state, limit=10_000)}
+
+
+def admit(store: Store, settings: Settings) -> None:
+    if store.count_active() >= settings.max_running_jobs + settings.max_queued_jobs:
+        raise HTTPException(429, f"the job queue is full ({settings.max_queued_jobs} waiting); try again later")
+
+
+def submit_named(jobs: JobManager, store: Store, settings: Settings, kind: str, params: dict, field: str, what: str,
+                 taken: Callable[[], bool]) -> str:
+    """Check a name, admit and submit under one lock, so two requests cannot take the same name."""
+    with _submitting:
+        if taken():
+            raise error(409, field, f"{what} already exists; choose another name")
+        admit(store, settings)
+        return jobs.submit(kind, params)
+
+
+def job_view(job: dict | None, kind: str) -> dict:
+    if job is None:
+        raise HTTPException(404, f"no {kind} job with that id")
+    return {"id": job["id"], "kind": job["kind"], "state": job["state"], "request": job["params"]["request"],
+            "progress": job["progress"], "result": job["result"], "error": job["error"], "schedule_id": job["schedule_id"],
+            "created": job["created"], "started": job["started"], "finished": job["finished"]}
+
+
+StateFilter = Annotated[Optional[Literal[JOB_STATES]], Query(alias="state", description="only jobs in this state")]  # type: ignore[valid-type]
+
+
+def job_routes(router: APIRouter, kind: str, collection: str, view: Callable[[dict | None], dict]) -> None:
+    """GET the list, GET one, DELETE (cancel) one: the same for every kind of job.
+
+    The routes take their tag from ``router`` (one router per collection).
+    """
+
+    @router.get(f"/v1/{collection}", dependencies=Read, name=f"list_{collection}")
+    def list_jobs(store: StoreDep, state_: StateFilter = None) -> list[dict]:
+        return [view(j) for j in store.jobs(kind, state=state_)]
+
+    @router.get(f"/v1/{collection}/{{job_id}}", dependencies=Read, name=f"get_{kind}")
+    def get_job(job_id: JobId, store: StoreDep) -> dict:
+        return view(store.job(job_id, kind))
+
+    @router.delete(f"/v1/{collection}/{{job_id}}", dependencies=Write, name=f"cancel_{kind}")
+    def cancel_job(job_id: JobId, store: StoreDep, jobs: JobsDep) -> dict:
+        """Cancel: a rollout commits its whole episodes, a training keeps a checkpoint, an evaluation is stopped."""
+        view(store.job(job_id, kind))  # 404 if there is none
+        return view(jobs.cancel(job_id))

@@ -1,0 +1,37 @@
+"""Dataset routes: list the datasets in the catalog and summarise one (episodes, steps, returns)."""
+
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Path
+
+from services.api.deps import CatalogDep, Read, message
+from services.catalog import NAME_PATTERN
+
+router = APIRouter(tags=["datasets"])
+
+
+@router.get("/v1/datasets", dependencies=Read)
+def list_datasets(catalog: CatalogDep) -> list[dict]:
+    # lazy: keeps start-up fast
+    from datasets import DatasetError
+
+    out = []
+    for name in catalog.dataset_names():
+        try:
+            s = catalog.dataset_summary(name)
+            out.append({"name": name, "episodes": s["episodes"], "steps": s["steps"], "return": s["return"]})
+        except DatasetError as exc:
+            out.append({"name": name, "error": str(exc)})
+    return out
+
+
+@router.get("/v1/datasets/{name}", dependencies=Read)
+def get_dataset(name: Annotated[str, Path(pattern=NAME_PATTERN)], catalog: CatalogDep) -> dict:
+    from datasets import DatasetError
+
+    try:
+        return catalog.dataset_summary(name)
+    except KeyError as exc:
+        raise HTTPException(404, message(exc)) from None
+    except DatasetError as exc:
+        raise HTTPException(409, f"dataset {name!r} cannot be read: {exc}") from None

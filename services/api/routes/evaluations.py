@@ -1,0 +1,40 @@
+"""Evaluation routes: submit an evaluation job (episodes of a model in the environment), and list, get
+and cancel evaluations; ``evaluation_params`` also builds the jobs the scheduler fires."""
+
+import dataclasses
+
+from fastapi import APIRouter
+
+from services.api.deps import CatalogDep, JobsDep, SettingsDep, StoreDep, Write, admit, error, job_routes, job_view, message
+from services.api.schemas import EvaluationRequest
+from services.catalog import Catalog
+from services.settings import Settings
+
+router = APIRouter(tags=["evaluations"])
+
+
+def evaluation_params(settings: Settings, catalog: Catalog, req: EvaluationRequest) -> dict:
+    if req.episodes > settings.max_eval_episodes:
+        raise error(422, "episodes", f"at most {settings.max_eval_episodes} episodes (settings: max_eval_episodes)")
+    try:
+        source, facts = catalog.source(req.model, seed=req.seed, greedy=req.greedy, target_rtg=req.target_rtg)
+    except KeyError as exc:
+        raise error(422, "model", message(exc)) from None
+    return {"request": req.model_dump(), "source": dataclasses.asdict(source), "facts": facts, "episodes": req.episodes,
+            "seed": req.seed, "workers": settings.eval_workers, "envs": min(8, req.episodes)}
+
+
+def evaluation_view(job: dict | None) -> dict:
+    view = job_view(job, "evaluation")
+    view["model"] = view["request"]["model"]
+    return view
+
+
+job_routes(router, "evaluation", "evaluations", evaluation_view)
+
+
+@router.post("/v1/evaluations", status_code=202, dependencies=Write)
+def create_evaluation(req: EvaluationRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep, jobs: JobsDep) -> dict:
+    params = evaluation_params(settings, catalog, req)
+    admit(store, settings)
+    return evaluation_view(store.job(jobs.submit("evaluation", params)))

@@ -1,0 +1,122 @@
+"""Inference routes: sessions that keep a playing client's context (open, step one frame, close) and the
+stateless /v1/act, which answers a Decision Transformer's action for a whole context."""
+
+import base64
+import binascii
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, HTTPException, Query, Request
+from starlette.concurrency import run_in_threadpool
+
+from datasets.schema import ACTION_NVEC, OBS_SHAPE
+from services.api.deps import JobId, Read, SessionsDep, SettingsDep, StoreDep, error, message
+from services.api.schemas import ActRequest, SessionRequest, StepRequest
+from services.sessions import FRAME_BYTES, action_json, decode_frame
+
+router = APIRouter(tags=["inference"])
+
+
+def _target(target_rtg) -> float | None:
+    return None if target_rtg == "auto" else float(target_rtg)
+
+
+@router.post("/v1/sessions", status_code=201, dependencies=Read)
+def open_session(req: SessionRequest, settings: SettingsDep, sessions: SessionsDep) -> dict:
+    try:
+        session = sessions.open(req.model, target_rtg=_target(req.target_rtg), greedy=req.greedy, seed=req.seed)
+    except KeyError as exc:
+        raise error(422, "model", message(exc)) from None
+    return {"id": session.id, "model": session.model, "target_rtg": session.target_rtg, "ttl_s": settings.session_ttl_s,
+            "frame": {"bytes": FRAME_BYTES, "dtype": "uint8", "shape": list(OBS_SHAPE)}}
+
+
+@router.get("/v1/sessions/{session_id}", dependencies=Read)
+def get_session(session_id: JobId, store: StoreDep, sessions: SessionsDep) -> dict:
+    row = store.session(session_id)
+    if row is None:
+        raise HTTPException(404, f"no session {session_id!r}")
+    return {**row, "steps": sessions.steps(session_id, default=row["steps"])}
+
+
+step_body = {"requestBody": {"required": True, "content": {
+    "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+    "application/json": {"schema": StepRequest.model_json_schema()}}}}
+
+
+@router.post("/v1/sessions/{session_id}/step", dependencies=Read, openapi_extra=step_body)
+async def session_step(session_id: JobId, request: Request, sessions: SessionsDep,
+                       reward: Annotated[float, Query(description="reward of the previous action (raw frames only)",
+                                                      allow_inf_nan=False, ge=-1e4, le=1e4)] = 0.0) -> dict:
+    """One frame in (raw 27,648 bytes as application/octet-stream, or base64 JSON), the action out."""
+    body = await request.body()
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if ctype == "application/octet-stream":
+        frame = decode_frame(body)
+    elif ctype == "application/json":
+        try:
+            step = StepRequest.model_validate_json(body)
+        except ValueError as exc:
+            raise HTTPException(422, f"body: expected {{'frame': base64, 'reward': float}} ({_first(exc)})") from None
+        frame, reward = decode_frame(_b64(step.frame, "frame")), step.reward
+    else:
+        raise HTTPException(415, "content-type must be application/octet-stream (raw frame) or application/json (base64 frame)")
+    return await run_in_threadpool(sessions.step, session_id, frame, reward)
+
+
+@router.delete("/v1/sessions/{session_id}", dependencies=Read)
+def close_session(session_id: JobId, sessions: SessionsDep) -> dict:
+    return sessions.close(session_id)
+
+
+@router.post("/v1/act", dependencies=Read)
+def act(req: ActRequest, sessions: SessionsDep) -> dict:
+    """Stateless, for debugging: a Decision Transformer's action from a whole context."""
+    # lazy: keeps start-up fast
+    import torch
+
+    try:
+        model, weights = sessions.load(req.model)
+    except KeyError as exc:
+        raise error(422, "model", message(exc)) from None
+    if model["kind"] != "decision-transformer":
+        raise error(422, "model", f"/v1/act takes a Decision Transformer; {req.model!r} is {model['kind']} (use a session)")
+    dt, _ = weights
+    K = dt.cfg.context_len
+    n = len(req.frames)
+    if n > K:
+        raise error(422, "frames", f"at most {K} frames (the model's context)")
+    if len(req.actions) != n - 1 or len(req.rewards) != n - 1:
+        raise error(422, "actions", f"give {n - 1} actions and {n - 1} rewards for {n} frames (one per frame but the last)")
+    for i, a in enumerate(req.actions):
+        if len(a) != len(ACTION_NVEC) or any(not 0 <= v < k for v, k in zip(a, ACTION_NVEC)):
+            raise error(422, "actions", f"actions[{i}] = {a}: expected 4 sub-actions in ranges {ACTION_NVEC}")
+    if not all(np.isfinite(req.rewards)):
+        raise error(422, "rewards", "rewards must be finite")
+    frames = np.stack([decode_frame(_b64(f, f"frames[{i}]")) for i, f in enumerate(req.frames)])
+    target = _target(req.target_rtg)
+    if target is None:
+        target = float(model["card"]["data"]["return"]["max"])
+    rtg = target - np.concatenate([[0.0], np.cumsum(req.rewards)])
+    actions = np.array(req.actions + [[0, 0, 0, 0]], np.int64)
+    with torch.inference_mode():
+        logits = dt(torch.tensor(rtg, dtype=torch.float32)[None, :, None], torch.from_numpy(frames)[None],
+                    torch.from_numpy(actions)[None], torch.tensor([[req.timestep]]), inference=True)[0, -1]
+    parts = torch.split(logits, ACTION_NVEC)
+    if req.greedy:
+        chosen = [int(p.argmax()) for p in parts]
+    else:
+        chosen = [int(torch.multinomial(torch.softmax(p, -1), 1)) for p in parts]
+    return {"model": req.model, "target_rtg": target, **action_json(chosen),
+            "probabilities": [torch.softmax(p, -1).tolist() for p in parts]}
+
+
+def _b64(text: str, field: str) -> bytes:
+    try:
+        return base64.b64decode(text, validate=True)
+    except (binascii.Error, ValueError):
+        raise HTTPException(422, f"{field}: not valid base64") from None
+
+
+def _first(exc: BaseException) -> str:
+    return str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__

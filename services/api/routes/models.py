@@ -1,0 +1,30 @@
+"""Model routes: list the trained models and exported policies in the catalog, one model's card, and its evaluations."""
+
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Path
+
+from services.api.deps import CatalogDep, Read, StoreDep, message
+from services.api.routes.evaluations import evaluation_view
+from services.catalog import NAME_PATTERN
+
+router = APIRouter(tags=["models"])
+
+
+@router.get("/v1/models", dependencies=Read)
+def list_models(catalog: CatalogDep) -> list[dict]:
+    return catalog.models()
+
+
+@router.get("/v1/models/{name}", dependencies=Read)
+def get_model(name: Annotated[str, Path(pattern=NAME_PATTERN)], catalog: CatalogDep) -> dict:
+    try:
+        return catalog.model(name)
+    except KeyError as exc:
+        raise HTTPException(404, message(exc)) from None
+
+
+@router.get("/v1/models/{name}/evaluations", dependencies=Read)
+def model_evaluations(name: Annotated[str, Path(pattern=NAME_PATTERN)], store: StoreDep) -> list[dict]:
+    """Every evaluation of this model (requested or scheduled), newest first."""
+    return [evaluation_view(j) for j in store.jobs("evaluation", limit=10_000) if j["params"]["request"]["model"] == name]

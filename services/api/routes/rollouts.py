@@ -1,0 +1,38 @@
+"""Rollout routes: submit a rollout job (it writes a new dataset), and list, get and cancel rollouts."""
+
+from fastapi import APIRouter
+
+from services.api.deps import (CatalogDep, JobsDep, SettingsDep, StoreDep, Write, active_names, error, job_routes, job_view,
+                               submit_named)
+from services.api.schemas import RolloutRequest
+
+router = APIRouter(tags=["rollouts"])
+
+
+def rollout_view(job: dict | None) -> dict:
+    view = job_view(job, "rollout")
+    done = view["result"] or view["progress"] or {}
+    view.update(steps=done.get("steps", 0), episodes=done.get("episodes", 0), mean_return=done.get("mean_return"),
+                dataset=view["request"]["dataset"])
+    return view
+
+
+@router.post("/v1/rollouts", status_code=202, dependencies=Write)
+def create_rollout(req: RolloutRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep, jobs: JobsDep) -> dict:
+    if req.steps > settings.max_rollout_steps:
+        raise error(422, "steps", f"at most {settings.max_rollout_steps} steps (settings: max_rollout_steps)")
+    if req.workers > settings.max_rollout_workers:
+        raise error(422, "workers", f"at most {settings.max_rollout_workers} workers (settings: max_rollout_workers)")
+    if req.episode_epsilons and req.epsilon:
+        raise error(422, "episode_epsilons", "give epsilon or episode_epsilons, not both")
+    if req.policy != "random" and req.policy not in catalog.registry.names():
+        raise error(422, "policy", f"unknown policy {req.policy!r}; choose one of {', '.join(catalog.registry.names() + ['random'])}")
+    out = catalog.dataset_path(req.dataset, exists=False)
+    params = {"request": req.model_dump(), **req.model_dump(), "out": str(out), "ray_address": settings.ray_address,
+              "registry": str(catalog.registry.root)}
+    job_id = submit_named(jobs, store, settings, "rollout", params, "dataset", f"dataset {req.dataset!r}",
+                          lambda: out.exists() or req.dataset in active_names(store, "rollout", "dataset"))
+    return rollout_view(store.job(job_id))
+
+
+job_routes(router, "rollout", "rollouts", rollout_view)

@@ -1,0 +1,61 @@
+"""Schedule routes: create, list, get and delete evaluation schedules (cron or interval, of one model or
+of the newest model of a variant), each shown with its runs."""
+
+from fastapi import APIRouter, HTTPException, Response
+
+from services.api.deps import CatalogDep, JobId, Read, SchedulerDep, SettingsDep, StoreDep, Write, error, message
+from services.api.schemas import ScheduleRequest
+from services.schedules import Scheduler, parse_cron
+from services.store import Store
+
+router = APIRouter(tags=["schedules"])
+
+
+def schedule_view(store: Store, scheduler: Scheduler, schedule: dict | None) -> dict:
+    if schedule is None:
+        raise HTTPException(404, "no schedule with that id")
+    runs = []
+    for fire_row in store.fires(schedule["id"]):
+        job = store.job(fire_row["job_id"]) if fire_row["job_id"] else None
+        runs.append({"slot": fire_row["slot"], "fired": fire_row["fired"], "model": fire_row["model"], "detail": fire_row["detail"],
+                     "job_id": fire_row["job_id"], "state": job["state"] if job else "skipped",
+                     "result": job["result"] if job else None})
+    return {"id": schedule["id"], **schedule["spec"], "created": schedule["created"], "next_run": scheduler.next_run(schedule["id"]),
+            "runs": runs}
+
+
+@router.post("/v1/schedules", status_code=201, dependencies=Write)
+def create_schedule(req: ScheduleRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep,
+                    scheduler: SchedulerDep) -> dict:
+    if req.cron is not None:
+        try:
+            parse_cron(req.cron)
+        except ValueError as exc:
+            raise error(422, "cron", str(exc)) from None
+    if req.interval_s is not None and req.interval_s < settings.min_schedule_interval_s:
+        raise error(422, "interval_s", f"at least {settings.min_schedule_interval_s} s (settings: min_schedule_interval_s)")
+    if req.episodes > settings.max_eval_episodes:
+        raise error(422, "episodes", f"at most {settings.max_eval_episodes} episodes (settings: max_eval_episodes)")
+    if req.model is not None:
+        try:
+            catalog.model(req.model)
+        except KeyError as exc:
+            raise error(422, "model", message(exc)) from None
+    return schedule_view(store, scheduler, scheduler.add(req.model_dump()))
+
+
+@router.get("/v1/schedules", dependencies=Read)
+def list_schedules(store: StoreDep, scheduler: SchedulerDep) -> list[dict]:
+    return [schedule_view(store, scheduler, s) for s in store.schedules()]
+
+
+@router.get("/v1/schedules/{schedule_id}", dependencies=Read)
+def get_schedule(schedule_id: JobId, store: StoreDep, scheduler: SchedulerDep) -> dict:
+    return schedule_view(store, scheduler, store.schedule(schedule_id))
+
+
+@router.delete("/v1/schedules/{schedule_id}", status_code=204, dependencies=Write)
+def delete_schedule(schedule_id: JobId, scheduler: SchedulerDep) -> Response:
+    if not scheduler.remove(schedule_id):
+        raise HTTPException(404, "no schedule with that id")
+    return Response(status_code=204)
