@@ -152,22 +152,45 @@ def _run_in_process(config, spec, progress, commit, on_progress, stop) -> None:
 # --- Ray ---------------------------------------------------------------------------------------
 
 
+LOOPBACK_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+
+
 def ensure_ray(address: str | None = None) -> bool:
-    """Connect to Ray; returns True if this call started it (and so should shut it down)."""
+    """Connect to Ray; returns True if this call started it (and so should shut it down).
+
+    An embedded Ray (no ``address``) is a one-machine cluster, so every listener it opens is bound
+    to loopback: the GCS, the raylet, the object manager, workers, the dashboard and runtime-env
+    agents and the metrics agent. Ray 2.61 takes ``_node_ip_address="127.0.0.1"`` as "this node's
+    reachable address" and swaps in the host's external IP; only with its "no cluster" switch
+    (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, read by the driver and inherited by every process
+    Ray starts) does it keep the node, and so its listeners, on 127.0.0.1. That switch is set
+    while ``ray.init`` starts the node, then restored (a later ``ray.init(address=...)`` must
+    use the host's address). ``tests/services/test_ray_exposure.py`` checks the result."""
     import ray
+    from ray._private import ray_constants
 
     if ray.is_initialized():
         return False
     if address:
         ray.init(address=address, logging_level=logging.WARNING)
-    else:
+        return True
+    saved_env, saved_flag = os.environ.get(LOOPBACK_ENV), ray_constants.ENABLE_RAY_CLUSTER
+    os.environ[LOOPBACK_ENV], ray_constants.ENABLE_RAY_CLUSTER = "0", False
+    try:
         ray.init(
             num_cpus=os.cpu_count(),
             object_store_memory=OBJECT_STORE_BYTES,
             include_dashboard=False,
             logging_level=logging.WARNING,
             log_to_driver=False,
+            _node_ip_address="127.0.0.1",
         )
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = saved_flag
+        if saved_env is None:
+            os.environ.pop(LOOPBACK_ENV, None)
+        else:
+            os.environ[LOOPBACK_ENV] = saved_env
     return True
 
 
