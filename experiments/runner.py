@@ -79,7 +79,7 @@ def write_json(path: Path, obj: dict) -> None:
 def run(config: RunnerConfig, on_event: Callable[[str], None] = log.info) -> None:
     from datasets import TrajectoryDataset
     from training.config import preset_config
-    from training.policy import DecisionTransformerSource
+    from training.dt_player import DecisionTransformerSource, resolve_target_rtg
     from training.train import config_to_json, read_curve
     from training.train import run as train
     from workers.evaluation import evaluate_parallel
@@ -90,7 +90,7 @@ def run(config: RunnerConfig, on_event: Callable[[str], None] = log.info) -> Non
         recipe = dataset.manifest.extra.get("recipe")
         if recipe and recipe.get("regime") != plan.regime:
             raise ValueError(f"{config.data} was made by regime {recipe.get('regime')!r}; experiment {plan.name!r} needs {plan.regime!r}")
-        best = float(dataset.episode_returns.max())
+        best, _ = resolve_target_rtg("auto", float(dataset.episode_returns.max()))
         data_facts = {"manifest_sha256": manifest_hash, "recipe": recipe, "steps": dataset.num_steps,
                       "episodes": dataset.num_episodes, "best_return": best,
                       "return_mean": float(dataset.episode_returns.mean())}
@@ -148,7 +148,7 @@ def _reference_rows(config: RunnerConfig, data_facts: dict, on_event) -> None:
     from workers.appo_policy import BatchedAppoPolicy
     from workers.episodes import RandomBatchedPolicy
     from workers.evaluation import evaluate
-    from workers.policies import PolicyRegistry
+    from workers.policy_registry import PolicyRegistry
 
     rows = {"random": None}
     if config.teacher:

@@ -8,22 +8,20 @@ not there is a ``KeyError`` that lists the ones that are.
 from __future__ import annotations
 
 import json
-import re
 import time
 from pathlib import Path
 
-from services.policies import PolicySource
+from datasets.names import NAME_RE, check_name
+from services.errors import relative_to_home
+from services.policy_factory import PolicySource, appo_source, dt_source, random_source
 
-NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"  # (the API's pydantic patterns; Python checks use fullmatch)
-NAME_RE = re.compile(r"[a-z0-9][a-z0-9_-]{0,63}")
 MODEL_CARD = "card.json"
 RANDOM_MODEL = {"name": "random", "kind": "random", "card": {"description": "uniform random sub-actions (the floor)"}}
+DT_CARD_KEYS = ("variant", "pe", "data")
 
 
-def check_name(kind: str, name: str) -> str:
-    if not isinstance(name, str) or not NAME_RE.fullmatch(name):
-        raise ValueError(f"invalid {kind} name {name!r}: 1-64 lower-case letters, digits, '_' or '-', starting with a letter or digit")
-    return name
+class CatalogError(Exception):
+    """A file of the catalog (a model card) that cannot be read; names it relative to the home."""
 
 
 def _dataset_name(data: dict) -> str:
@@ -33,7 +31,7 @@ def _dataset_name(data: dict) -> str:
 
 class Catalog:
     def __init__(self, home: Path, registry: Path | None = None):
-        from workers.policies import PolicyRegistry
+        from workers.policy_registry import PolicyRegistry
 
         self.home = Path(home)
         self.datasets_dir = self.home / "datasets"
@@ -56,36 +54,76 @@ class Catalog:
     def dataset_summary(self, name: str) -> dict:
         from datasets import TrajectoryDataset
 
-        with TrajectoryDataset.open(self.dataset_path(name), strict=False) as ds:
-            summary = ds.summary()
+        from datasets import DatasetError
+
+        try:
+            with TrajectoryDataset.open(self.dataset_path(name), strict=False) as ds:
+                summary = ds.summary()
+        except DatasetError as exc:  # the same error, naming files relative to the home
+            raise DatasetError(self.relative(str(exc))) from None
         summary["name"] = name
         summary["path"] = name  # the server's paths are its own business
+        summary["skipped_shards"] = [self.relative(s) for s in summary["skipped_shards"]]
         return summary
+
+    def relative(self, text: str) -> str:
+        """``text`` with the server's paths written relative to its home."""
+        return relative_to_home(text, self.home)
 
     # --- models ---------------------------------------------------------------------------------
     def dt_names(self) -> list[str]:
         return sorted(p.name for p in self.models_dir.iterdir() if NAME_RE.fullmatch(p.name) and (p / MODEL_CARD).is_file())
 
     def dt_card(self, name: str) -> dict:
-        return json.loads((self.models_dir / name / MODEL_CARD).read_text())
+        """A trained model's card; CatalogError naming the file if it is not a readable card."""
+        path = self.models_dir / check_name("model", name) / MODEL_CARD
+        try:
+            card = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise CatalogError(f"{self.relative(str(path))}: unreadable model card ({type(exc).__name__}: {exc})") from None
+        if not isinstance(card, dict):
+            raise CatalogError(f"{self.relative(str(path))}: malformed model card (a JSON object expected, got {type(card).__name__})")
+        missing = [k for k in DT_CARD_KEYS if k not in card]
+        data = card.get("data")
+        if not missing and not (isinstance(data, dict) and isinstance(data.get("return"), dict) and "max" in data["return"]):
+            missing = ["data.return.max"]
+        if missing:
+            raise CatalogError(f"{self.relative(str(path))}: malformed model card (no {', '.join(missing)})")
+        return card
+
+    def appo_card(self, name: str) -> dict:
+        """An exported policy's card; KeyError naming the policies, CatalogError naming an unreadable file."""
+        try:
+            return self.registry.card(name)
+        except ValueError as exc:
+            raise CatalogError(self.relative(str(exc))) from None
 
     def model_names(self) -> list[str]:
         return self.dt_names() + [n for n in self.registry.names() if n not in self.dt_names()] + ["random"]
 
     def models(self) -> list[dict]:
-        out = [{"name": n, "kind": "decision-transformer", "card": self.dt_card(n)} for n in self.dt_names()]
-        out += [{"name": c["name"], "kind": "appo", "card": c} for c in self.registry.cards() if c["name"] not in self.dt_names()]
+        """Every model; one whose card cannot be read is listed with its ``error`` (the others stand)."""
+        dt = self.dt_names()
+        out = []
+        for kind, names, read in (("decision-transformer", dt, self.dt_card),
+                                  ("appo", [n for n in self.registry.names() if n not in dt], self.appo_card)):
+            for n in names:
+                try:
+                    out.append({"name": n, "kind": kind, "card": read(n)})
+                except CatalogError as exc:
+                    out.append({"name": n, "kind": kind, "error": str(exc)})
         return out + [RANDOM_MODEL]
 
     def model(self, name: str) -> dict:
-        """One model by name (the same entry ``models()`` lists); KeyError naming the models."""
+        """One model by name (the same entry ``models()`` lists); KeyError naming the models,
+        CatalogError naming its card if that cannot be read."""
         if name == "random":
             return RANDOM_MODEL
         check_name("model", name)
         if (self.models_dir / name / MODEL_CARD).is_file():
             return {"name": name, "kind": "decision-transformer", "card": self.dt_card(name)}
         if name in self.registry.names():
-            return {"name": name, "kind": "appo", "card": self.registry.card(name)}
+            return {"name": name, "kind": "appo", "card": self.appo_card(name)}
         raise KeyError(f"unknown model {name!r}; models: {', '.join(self.model_names())}")
 
     def register_dt(self, name: str, card: dict) -> None:
@@ -104,6 +142,17 @@ class Catalog:
         self.register_dt(name, {"kind": "decision-transformer", "variant": variant, "pe": pe,
                                 "data": {k: data[k] for k in ("episodes", "steps", "return")},
                                 "metrics": json.loads(metrics.read_text()) if metrics.is_file() else None, **facts})
+
+    def release_run(self, name: str) -> bool:
+        """Free a name a training reserved but never registered (it failed or was cancelled): its
+        run directory goes. A registered model (one with a card) is never touched."""
+        run_dir = self.models_dir / check_name("model", name)
+        if not run_dir.is_dir() or (run_dir / MODEL_CARD).exists():
+            return False
+        import shutil
+
+        shutil.rmtree(run_dir, ignore_errors=True)
+        return True
 
     def import_run(self, run: Path, name: str):
         """Copy a run trained elsewhere (``corridor train``) in as model ``name``; returns its config.
@@ -136,23 +185,28 @@ class Catalog:
         return cfg
 
     def latest(self, variant: str) -> str | None:
-        cards = [self.dt_card(n) for n in self.dt_names()]
+        cards = [m["card"] for m in self.models() if m["kind"] == "decision-transformer" and "card" in m]
         cards = [c for c in cards if c.get("variant") == variant]
         return max(cards, key=lambda c: c["registered"])["name"] if cards else None
 
     def source(self, name: str, *, seed: int = 0, greedy: bool = False, target_rtg: float | str | None = "auto") -> tuple[PolicySource, dict]:
-        """A picklable policy description for evaluation, and facts to record with the result."""
-        kind = self.model(name)["kind"]
+        """A picklable policy description for playing model ``name``, and facts to record with the result."""
+        kind = self.model(name)["kind"]  # KeyError naming the models
         if kind == "random":
-            return PolicySource("random", "random", seed, greedy), {"model": name, "kind": kind}
+            return random_source(seed, greedy)
         if kind == "appo":
-            return (PolicySource("appo", name, seed, greedy, registry=str(self.registry.root)), {"model": name, "kind": kind})
+            return appo_source(name, self.registry.root, seed, greedy)
         card = self.dt_card(name)
-        if target_rtg in (None, "auto"):
-            target = float(card["data"]["return"]["max"])
-            extra = {"target_rtg_source": "max episode return of the training data"}
-        else:
-            target, extra = float(target_rtg), {}
-        run_dir = self.models_dir / name
-        return (PolicySource("dt", str(run_dir), seed, greedy, target),
-                {"model": name, "kind": kind, "variant": card["variant"], "pe": card["pe"], "target_rtg": target, **extra})
+        return dt_source(self.models_dir / name, card["data"], name=name, variant=card["variant"], pe=card["pe"], seed=seed,
+                         greedy=greedy, target_rtg=target_rtg)
+
+    def decision_transformer(self, name: str):
+        """(model, card) of a trained Decision Transformer, loaded once per checkpoint; KeyError naming
+        the models, ValueError if ``name`` is a model of another kind."""
+        model = self.model(name)
+        if model["kind"] != "decision-transformer":
+            raise ValueError(f"{name!r} is {model['kind']}, not a Decision Transformer")
+        from training.train import load_model_cached  # lazy: keeps start-up fast
+
+        dt, _ = load_model_cached(self.models_dir / name / "model.pt")
+        return dt, model["card"]

@@ -13,6 +13,8 @@ from typing import Annotated, Optional
 
 import typer
 
+from services.errors import message
+
 app = typer.Typer(help="corridor: data generation and offline training for ViZDoom Deadly Corridor.", no_args_is_help=True)
 dataset_app = typer.Typer(help="Inspect, verify and export trajectory datasets.", no_args_is_help=True)
 appo_app = typer.Typer(help="Train the APPO expert with Sample Factory.", no_args_is_help=True)
@@ -33,11 +35,6 @@ class Codec(str, Enum):
 
 class ExportFormat(str, Enum):
     minari = "minari"
-
-
-def _message(exc: Exception) -> str:
-    """KeyError's str() adds quotes around the message; every other error reads as it is."""
-    return str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)
 
 
 def _floats(text: str | None, flag: str) -> tuple[float, ...]:
@@ -160,7 +157,7 @@ def rollout(
 
     from datasets import DatasetError
     from workers.appo_policy import ActionMixing
-    from workers.policies import PolicyRegistry
+    from workers.policy_registry import PolicyRegistry
     from workers.rollout import RolloutConfig, run
 
     try:
@@ -174,7 +171,7 @@ def rollout(
         if policy != "random":
             reg.card(policy)  # unknown or malformed names fail here, before any work starts
     except (ValueError, KeyError) as exc:
-        _fail(_message(exc), 2)
+        _fail(message(exc), 2)
     bar = tqdm(total=steps, unit="step", dynamic_ncols=True)
 
     def on_progress(progress) -> None:
@@ -250,7 +247,7 @@ def appo_export(
     registry: Annotated[Optional[Path], typer.Option(help="policy registry directory")] = None,
 ) -> None:
     """Export a checkpoint as a policy (weights + config + card, no optimizer state) and evaluate it."""
-    from workers.policies import PolicyRegistry, export_checkpoint
+    from workers.policy_registry import PolicyRegistry, export_checkpoint
 
     try:
         card = export_checkpoint(checkpoint, name, registry=PolicyRegistry(registry), episodes=episodes, seed=seed, num_envs=envs)
@@ -264,7 +261,7 @@ def appo_export(
 @app.command("policies")
 def policies(registry: Annotated[Optional[Path], typer.Option(help="policy registry directory")] = None) -> None:
     """List exported policies with their evaluation."""
-    from workers.policies import PolicyRegistry
+    from workers.policy_registry import PolicyRegistry
 
     for card in PolicyRegistry(registry).cards():
         ev = card["evaluation"]
@@ -302,6 +299,7 @@ def train_dt(
     """Train a Decision Transformer (baseline, MAT or M-SAT) on a dataset."""
     from datasets import DatasetError, TrajectoryDataset
     from training.config import preset_config
+    from training.dt_player import resolve_target_rtg
     from training.train import run
 
     overrides = dict(n_layer=n_layer, n_head=n_head, d_model=d_model, context_len=context_len, batch_size=batch_size,
@@ -310,7 +308,8 @@ def train_dt(
     try:
         config = preset_config(preset, variant=variant, pe=pe, seed=seed, **overrides)
         with TrajectoryDataset.open(data, verify_checksums=verify_checksums) as dataset:
-            evaluate_epoch = _epoch_evaluator(eval_episodes, eval_envs, float(dataset.episode_returns.max()), seed) if eval_episodes else None
+            auto_target, _ = resolve_target_rtg("auto", float(dataset.episode_returns.max()))
+            evaluate_epoch = _epoch_evaluator(eval_episodes, eval_envs, auto_target, seed) if eval_episodes else None
             metrics = run(config, dataset, out, resume=resume, evaluate=evaluate_epoch,
                           checkpoint_every=checkpoint_every, handle_signals=True)
     except (ValueError, FileExistsError, FileNotFoundError) as exc:
@@ -327,7 +326,7 @@ def train_dt(
 
 def _epoch_evaluator(episodes: int, envs: int, target: float, seed: int):
     """Per-epoch evaluation for training: play the live model (training itself never imports workers)."""
-    from training.policy import DecisionTransformerPolicy
+    from training.dt_player import DecisionTransformerPolicy
     from workers.evaluation import evaluate
 
     def evaluate_epoch(model, epoch: int) -> dict:
@@ -356,14 +355,14 @@ def eval_cmd(
     """Play a Decision Transformer, the APPO expert or the random policy in the real environment (JSON result)."""
     import os
 
-    from services.policies import resolve
+    from services.policy_factory import resolve
     from workers.evaluation import evaluate_parallel
 
     try:
         source, extra = resolve(model, seed=seed, greedy=greedy, target_rtg=target_rtg, registry=registry)
         result = evaluate_parallel(source, episodes, seed=seed, workers=min(workers, os.cpu_count() or 1), num_envs=envs)
     except (ValueError, KeyError) as exc:
-        _fail(_message(exc) + " (a model is a training run directory, 'random' or an exported policy name)", 2)
+        _fail(message(exc) + " (a model is a training run directory, 'random' or an exported policy name)", 2)
     text = json.dumps({**result.to_json(), **extra, "greedy": greedy}, indent=2)
     if out is not None:
         out.write_text(text)
@@ -387,7 +386,7 @@ def experiment_data(
     from experiments.recipes import RECIPES
     from experiments.recipes import regime as find_regime
     from workers.appo_policy import ActionMixing
-    from workers.policies import PolicyRegistry
+    from workers.policy_registry import PolicyRegistry
     from workers.rollout import RolloutConfig, run
 
     try:
@@ -402,7 +401,7 @@ def experiment_data(
         with TrajectoryDataset.open(out) as ds:
             digest = ds.manifest.sha256()
     except (ValueError, KeyError) as exc:
-        _fail(_message(exc), 2)
+        _fail(message(exc), 2)
     except DatasetError as exc:
         _fail(str(exc))
     typer.echo(f"regime {regime}: {result.episodes} episodes, {result.steps} steps -> {out} (manifest sha256 {digest})")
@@ -447,7 +446,7 @@ def experiment_run(
         run(config, on_event=lambda msg: typer.echo(msg))
         write_index(results, experiments(recipes or RECIPES))
     except (ValueError, KeyError) as exc:
-        _fail(_message(exc), 2)
+        _fail(message(exc), 2)
     except DatasetError as exc:
         _fail(str(exc))
     typer.echo((results / name / "report.md").read_text())
@@ -465,7 +464,7 @@ def experiment_report(
     try:
         index = write_index(results, experiments(recipes or RECIPES))
     except (ValueError, KeyError) as exc:
-        _fail(_message(exc), 2)
+        _fail(message(exc), 2)
     typer.echo(index.read_text())
 
 

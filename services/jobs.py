@@ -19,6 +19,7 @@ from typing import Callable
 
 import ray
 
+from services.errors import describe, relative_to_home
 from services.store import Store
 
 log = logging.getLogger(__name__)
@@ -26,7 +27,7 @@ log = logging.getLogger(__name__)
 # --- the job functions (run inside the job's actor) --------------------------------------------
 def rollout_job(p: dict, report: Callable[[dict], None], stop: Callable[[], bool]) -> dict:
     from workers.appo_policy import ActionMixing
-    from workers.policies import PolicyRegistry
+    from workers.policy_registry import PolicyRegistry
     from workers.rollout import RolloutConfig, run
 
     stop_event = threading.Event()
@@ -56,12 +57,12 @@ def training_job(p: dict, report: Callable[[dict], None], stop: Callable[[], boo
         torch.set_num_threads(p["threads"])
     config = preset_config(p["preset"], variant=p["variant"], pe=p["pe"], seed=p["seed"], **p["overrides"])
     with TrajectoryDataset.open(Path(p["data"]), verify_checksums=True) as dataset:
-        metrics = run(config, dataset, Path(p["out"]), progress=False, on_step=report, stop=stop)
+        metrics = run(config, dataset, Path(p["out"]), resume=bool(p.get("resume")), progress=False, on_step=report, stop=stop)
     return {"metrics": metrics, "config": config_to_json(config), "model": p["name"], "stopped": bool(metrics.get("stopped"))}
 
 
 def evaluation_job(p: dict, report: Callable[[dict], None], stop: Callable[[], bool]) -> dict:
-    from services.policies import PolicySource
+    from services.policy_factory import PolicySource
     from workers.evaluation import evaluate_parallel
 
     source = PolicySource(**p["source"])
@@ -107,8 +108,10 @@ class _Running:
 
 class JobManager:
     def __init__(self, store: Store, *, max_running: int, poll_s: float, actor_options: Callable[[str, dict], dict] | None = None,
-                 on_finished: Callable[[dict, dict], None] | None = None, on_success: Callable[[dict, dict], None] | None = None):
+                 on_finished: Callable[[dict, dict], None] | None = None, on_success: Callable[[dict, dict], None] | None = None,
+                 home: Path | None = None):
         self.store = store
+        self.home = Path(home) if home is not None else Path.cwd()  # errors name files relative to it
         self.max_running = max_running
         self.poll_s = poll_s
         self.actor_options = actor_options or (lambda kind, params: {})
@@ -219,8 +222,9 @@ class JobManager:
     def _finish(self, job_id: str, running: _Running, progress: dict | None) -> None:
         try:
             result = ray.get(running.result_ref)
-            # a result came back: it says itself whether it was stopped (a cancel that lost the race changes nothing)
-            cancelled = bool(result.get("cancelled") or result.get("stopped"))
+            # a cancel once acknowledged is honoured, even if the job then finished before it noticed:
+            # no model registered, the job recorded as cancelled (with what it had done)
+            cancelled = running.cancelled or bool(result.get("cancelled") or result.get("stopped"))
             if not cancelled and self.on_success is not None:
                 self.on_success(self.store.job(job_id), result)
             self.store.finish_job(job_id, "cancelled" if cancelled else "succeeded", result=result, progress=progress)
@@ -231,10 +235,10 @@ class JobManager:
                 self.store.finish_job(job_id, "failed", error=f"the job's process died: {_first_line(exc)}", progress=progress)
         except ray.exceptions.RayTaskError as exc:
             cause = exc.cause if getattr(exc, "cause", None) is not None else exc
-            self.store.finish_job(job_id, "failed", error=f"{type(cause).__name__}: {cause}", progress=progress)
+            self.store.finish_job(job_id, "failed", error=relative_to_home(describe(cause), self.home), progress=progress)
             log.warning("job %s failed: %s", job_id, "".join(traceback.format_exception_only(type(cause), cause)).strip())
         except Exception as exc:  # noqa: BLE001 - any other Ray or registration error still ends the job
-            self.store.finish_job(job_id, "failed", error=f"{type(exc).__name__}: {_first_line(exc)}", progress=progress)
+            self.store.finish_job(job_id, "failed", error=relative_to_home(describe(exc), self.home), progress=progress)
             log.exception("job %s", job_id)
         finally:
             with self._lock:

@@ -63,50 +63,19 @@ class Sessions:
         self.ttl_s = ttl_s
         self.max_sessions = max_sessions
         self._sessions: dict[str, Session] = {}
-        self._weights: dict[tuple, object] = {}
         self._lock = threading.Lock()
 
     def __len__(self) -> int:
         return len(self._sessions)
 
-    def load(self, name: str):
-        """(kind, weights) for a model, loaded once."""
-        model = self.catalog.model(name)  # KeyError naming the models
-        key = (name, model["card"].get("registered"), model["card"].get("sha256"))
-        with self._lock:
-            if key not in self._weights:
-                if model["kind"] == "decision-transformer":
-                    from training.train import load_model
-
-                    self._weights[key] = load_model(self.catalog.models_dir / name / "model.pt")
-                elif model["kind"] == "appo":
-                    self._weights[key] = self.catalog.registry.load_net(name)
-                else:
-                    self._weights[key] = None
-            return model, self._weights[key]
-
-    def build_policy(self, name: str, *, target_rtg: float | None, greedy: bool, seed: int):
-        model, weights = self.load(name)
-        if model["kind"] == "decision-transformer":
-            from training.policy import DecisionTransformerPolicy
-
-            dt, _ = weights
-            if target_rtg is None:
-                target_rtg = float(model["card"]["data"]["return"]["max"])
-            return DecisionTransformerPolicy(dt, 1, target_rtg, greedy=greedy, seed=seed, policy_id=name), target_rtg
-        if model["kind"] == "appo":
-            from workers.appo_policy import ActionMixing, BatchedAppoPolicy
-
-            net, _ = weights
-            return BatchedAppoPolicy(net, 1, ActionMixing(greedy=greedy), seed=seed, policy_id=name), None
-        from workers.episodes import RandomBatchedPolicy
-
-        return RandomBatchedPolicy(seed), None
-
-    def open(self, name: str, *, target_rtg: float | None, greedy: bool, seed: int) -> Session:
+    def open(self, name: str, *, target_rtg: float | str | None, greedy: bool, seed: int) -> Session:
+        """A session playing model ``name`` (KeyError naming the models). Weights are loaded once per
+        model version and shared by its sessions (``load_model_cached`` / ``load_net_cached``)."""
         self.expire()
-        policy, target = self.build_policy(name, target_rtg=target_rtg, greedy=greedy, seed=seed)
+        source, facts = self.catalog.source(name, seed=seed, greedy=greedy, target_rtg=target_rtg)
+        policy = source(1)
         policy.reset(0)
+        target = facts.get("target_rtg")
         now = time.time()
         session = Session(uuid.uuid4().hex[:16], name, policy, target, now, now)
         with self._lock:

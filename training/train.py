@@ -338,6 +338,23 @@ def load_model(path: Path, device: str = "cpu") -> tuple[DecisionTransformer, Tr
     return model, config
 
 
+_LOADED: dict[tuple, tuple[DecisionTransformer, TrainConfig]] = {}
+_LOADED_MAX = 8
+
+
+def load_model_cached(path: Path) -> tuple[DecisionTransformer, TrainConfig]:
+    """``load_model`` once per checkpoint file version in this process (sessions and evaluation
+    workers build many players from one model). The model is in eval mode and must not be trained."""
+    path = Path(path).resolve()
+    st = path.stat()
+    key = (str(path), st.st_mtime_ns, st.st_size)
+    if key not in _LOADED:
+        if len(_LOADED) >= _LOADED_MAX:
+            _LOADED.pop(next(iter(_LOADED)))
+        _LOADED[key] = load_model(path)
+    return _LOADED[key]
+
+
 def _summary_writer(out: Path):
     from torch.utils.tensorboard import SummaryWriter
 

@@ -193,3 +193,14 @@ class BatchedAppoPolicy:
             replace = self.rng.random(actions.shape) < eps
             actions = np.where(replace, self.rng.integers(0, ACTION_NVEC, size=actions.shape), actions)
         return actions
+
+
+def make_batched_policy(net: AppoPolicyNet | None, num_envs: int, mixing: ActionMixing = ActionMixing(), *, seed: int = 0,
+                        policy_id: str = "appo"):
+    """The batched player of an APPO network, or the uniform-random floor when ``net`` is None: the
+    one place in ``workers`` that turns a policy into something that plays."""
+    from workers.episodes import RandomBatchedPolicy  # (episodes steps the env; this module needs no env)
+
+    if net is None:
+        return RandomBatchedPolicy(seed)
+    return BatchedAppoPolicy(net, num_envs, mixing, seed=seed, policy_id=policy_id)

@@ -23,8 +23,8 @@ import numpy as np
 
 from datasets import ShardInfo, ShardWriter
 from datasets.schema import CODECS, DEFAULT_CODEC
-from workers.appo_policy import ActionMixing, BatchedAppoPolicy, load_policy_net
-from workers.episodes import BatchedEpisodes, RandomBatchedPolicy, episode_seed
+from workers.appo_policy import ActionMixing, load_policy_net, make_batched_policy
+from workers.episodes import BatchedEpisodes, episode_seed
 
 SLOTS_PER_STREAM = 1000  # shard slot = stream * SLOTS_PER_STREAM + seq
 STREAMS_PER_INCARNATION = 1000  # stream = incarnation * STREAMS_PER_INCARNATION + worker index
@@ -119,11 +119,8 @@ class RolloutWorker:
         self.quota = quota
         self.codec, self.codec_level, self.shard_steps = codec, codec_level, shard_steps
         policy_seed = int(np.random.SeedSequence([job_seed, self.stream, 1]).generate_state(1)[0])
-        if policy.name == "random":
-            batched = RandomBatchedPolicy(policy_seed)
-        else:
-            net, _ = load_policy_net(policy.weights)
-            batched = BatchedAppoPolicy(net, num_envs, policy.mixing, seed=policy_seed, policy_id=policy.name)
+        net = None if policy.name == "random" else load_policy_net(policy.weights)[0]
+        batched = make_batched_policy(net, num_envs, policy.mixing, seed=policy_seed, policy_id=policy.name)
         self.episodes = BatchedEpisodes(num_envs, batched, lambda k: episode_seed(job_seed, self.stream, k))
         self._seq = 0
         self._writer: ShardWriter | None = None
@@ -192,7 +189,7 @@ def quotas(steps: int, workers: int) -> list[int]:
 def policy_spec(config: RolloutConfig, registry=None) -> PolicySpec:
     if config.policy == "random":
         return PolicySpec("random", mixing=config.mixing)
-    from workers.policies import PolicyRegistry
+    from workers.policy_registry import PolicyRegistry
 
     reg = registry if registry is not None else PolicyRegistry()
     weights = reg.policy_bytes(config.policy)  # raises KeyError naming the known policies

@@ -17,7 +17,7 @@ from prometheus_client.core import GaugeMetricFamily
 from services.api import routes
 from services.api.routes.evaluations import evaluation_params
 from services.api.schemas import EvaluationRequest
-from services.catalog import Catalog
+from services.catalog import Catalog, CatalogError
 from services.jobs import JobManager
 from services.schedules import Scheduler
 from services.sessions import SessionError, Sessions
@@ -97,6 +97,11 @@ async def _session_error(request: Request, exc: SessionError):
     return JSONResponse({"detail": str(exc)}, status_code=exc.status)
 
 
+async def _catalog_error(request: Request, exc: CatalogError):
+    """A model whose card cannot be read: 409 naming the file (relative to the home)."""
+    return JSONResponse({"detail": str(exc)}, status_code=409)
+
+
 async def _validation_error(request: Request, exc: RequestValidationError):
     detail = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in exc.errors()]
     return JSONResponse({"detail": detail}, status_code=422)
@@ -123,6 +128,24 @@ def recover_dataset(store: Store, job: dict) -> None:
     log.warning("dataset %s: recovered, %d closed shard(s) committed", out.name, len(adopted))
 
 
+def resume_trainings(store: Store, catalog: Catalog, jobs: JobManager) -> None:
+    """Trainings a server shutdown interrupted continue from their checkpoint in a new job (same
+    name, same request); one with no checkpoint frees its name."""
+    for job in store.jobs("training", state="interrupted", limit=10_000):
+        if (job["progress"] or {}).get("resumed_by") or (job["progress"] or {}).get("released"):
+            continue
+        name = job["params"]["name"]
+        if name in catalog.dt_names():
+            continue  # registered after all
+        if (catalog.models_dir / name / "model.pt").is_file():
+            new_id = jobs.submit("training", {**job["params"], "resume": True, "resumes": job["id"]})
+            store.update_job(job["id"], progress={**(job["progress"] or {}), "resumed_by": new_id})
+            log.warning("training %s (%s) was interrupted: resumed from its checkpoint as job %s", job["id"], name, new_id)
+        else:
+            catalog.release_run(name)
+            store.update_job(job["id"], progress={**(job["progress"] or {}), "released": True})
+
+
 @contextlib.asynccontextmanager
 async def lifespan(app: FastAPI):
     import torch
@@ -136,6 +159,7 @@ async def lifespan(app: FastAPI):
         log.warning("job %s (%s) of a previous server run marked interrupted", job["id"], job["kind"])
     for job in store.jobs("rollout", state="interrupted", limit=10_000):
         recover_dataset(store, job)  # its writers died with that server
+    resume_trainings(store, app.state.catalog, app.state.jobs)
     previous = signal.getsignal(signal.SIGTERM)  # ray.init replaces it with sys.exit; uvicorn's shuts down gracefully
     ray_started = ensure_ray(settings.ray_address)
     if previous is not None:
@@ -176,8 +200,10 @@ def create_app(settings: Settings) -> FastAPI:
         if job["kind"] == "rollout" and job["state"] == "failed" and "process died" in (job["error"] or ""):
             time.sleep(1.0)  # Ray takes the dead coordinator's worker actors down with it
             recover_dataset(store, job)
+        if job["kind"] == "training" and job["state"] in ("failed", "cancelled") and catalog.release_run(job["params"]["name"]):
+            log.info("training %s %s: model name %r free again", job["id"], job["state"], job["params"]["name"])
 
-    jobs = JobManager(store, max_running=settings.max_running_jobs, poll_s=settings.job_poll_s,
+    jobs = JobManager(store, max_running=settings.max_running_jobs, poll_s=settings.job_poll_s, home=settings.home,
                       actor_options=actor_options, on_finished=on_finished, on_success=on_success)
     sessions = Sessions(catalog, store, ttl_s=settings.session_ttl_s, max_sessions=settings.max_sessions)
 
@@ -199,6 +225,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.add_middleware(_Guard, max_body=settings.max_body_bytes, metrics=metrics)
 
     app.add_exception_handler(SessionError, _session_error)
+    app.add_exception_handler(CatalogError, _catalog_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
 
     app.include_router(routes.ops.router)

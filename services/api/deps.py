@@ -86,10 +86,6 @@ def error(status: int, field: str | None, message: str) -> HTTPException:
     return HTTPException(status, [{"loc": ["body", field], "msg": message, "type": "value_error"}])
 
 
-def message(exc: BaseException) -> str:
-    return exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
-
-
 # --- the job queue -------------------------------------------------------------------------------
 _submitting = threading.Lock()  # a name check and the submit that reserves the name happen together
 

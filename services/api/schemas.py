@@ -4,8 +4,8 @@ from typing import Annotated, Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from datasets.names import NAME_PATTERN
 from datasets.schema import OBS_SHAPE
-from services.catalog import NAME_PATTERN
 from services.sessions import FRAME_BYTES
 
 Name = Annotated[str, Field(pattern=NAME_PATTERN, max_length=64, description="1-64 of [a-z0-9_-], starting with a letter or digit")]

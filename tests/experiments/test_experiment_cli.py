@@ -59,7 +59,7 @@ def test_a_regime_is_one_command_and_the_same_recipe_gives_the_same_manifest(reg
 def test_per_episode_epsilon_plays_as_recorded(policy_registry):
     """Greedy play with episode epsilons {0, 1}: an epsilon-0 episode is the argmax, an epsilon-1 one uniform."""
     from workers.appo_policy import ActionMixing, BatchedAppoPolicy
-    from workers.policies import PolicyRegistry
+    from workers.policy_registry import PolicyRegistry
 
     net, _ = PolicyRegistry(policy_registry).load_net("tiny-expert")
     policy = BatchedAppoPolicy(net, 16, ActionMixing(greedy=True, episode_epsilons=(0.0, 1.0)), seed=3)

@@ -107,7 +107,7 @@ def test_training_job_registers_its_model(api, model):
 
 def test_evaluation_job_equals_local_evaluation(api, model, server):
     """Greedy play is deterministic: the server's result must be what `corridor eval` computes here."""
-    from services.policies import PolicySource
+    from services.policy_factory import PolicySource
     from workers.evaluation import evaluate_parallel
 
     r = api.post("/v1/evaluations", json={"model": "tiny-msat", "episodes": 3, "seed": 5, "greedy": True, "target_rtg": 3.0})
@@ -130,9 +130,13 @@ def test_schedule_fires_once_per_slot_and_records_results(api, model):
     assert api.delete(f"/v1/schedules/{sid}").status_code == 204
     runs = [run for run in body["runs"] if run["state"] == "succeeded"]
     assert all(run["model"] == "tiny-msat" and run["result"]["episodes"] == 1 for run in runs)
-    fired_jobs = sorted(run["job_id"] for run in body["runs"] if run["job_id"])
-    scheduled = sorted(j["id"] for j in api.get("/v1/evaluations", params={"state": "succeeded"}).json() if j["schedule_id"] == sid)
-    assert set(scheduled) <= set(fired_jobs) and len(fired_jobs) == len(set(fired_jobs))  # one evaluation per firing
+    slots = [run["slot"] for run in body["runs"]]
+    assert len(slots) == len(set(slots)), slots  # each slot fired at most once
+    assert all(b - a >= 2 - 1e-6 for a, b in zip(sorted(slots), sorted(slots)[1:])), slots  # slots are interval_s apart
+    fired_jobs = {run["job_id"] for run in body["runs"] if run["job_id"]}
+    scheduled = [j for j in api.get("/v1/evaluations").json() if j["schedule_id"] == sid]
+    # every recorded firing is one evaluation of this schedule (at most one more fired between the last read and the delete)
+    assert fired_jobs <= {j["id"] for j in scheduled} and len(scheduled) - len(fired_jobs) <= 1
     n = len(api.get("/v1/evaluations").json())
     time.sleep(4.5)
     assert len(api.get("/v1/evaluations").json()) == n and api.get(f"/v1/schedules/{sid}").status_code == 404
@@ -142,7 +146,7 @@ def test_schedule_fires_once_per_slot_and_records_results(api, model):
 
 def test_session_plays_a_whole_episode_like_local_play(server, model):
     """An episode played through the session API (raw frames) equals the same greedy policy played here."""
-    from services.policies import PolicySource
+    from services.policy_factory import PolicySource
     from workers.env import DeadlyCorridorEnv
 
     with server.client(READ) as c:  # inference needs only the read scope

@@ -113,7 +113,7 @@ def test_policy_with_cached_state_embeddings_equals_the_full_forward(variant):
     forward pass over the raw frames of the same context (also once the context has rolled)."""
     import numpy as np
 
-    from training.policy import DecisionTransformerPolicy
+    from training.dt_player import DecisionTransformerPolicy
 
     K = 4
     model = _model(variant, "standard", K=K)

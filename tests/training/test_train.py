@@ -13,7 +13,7 @@ from datasets import ContextWindowSampler, TrajectoryDataset
 from training.config import preset_config
 from training.train import action_accuracy, load_model, run
 from workers.appo_policy import ActionMixing
-from workers.policies import PolicyRegistry
+from workers.policy_registry import PolicyRegistry
 from workers.rollout import RolloutConfig
 from workers.rollout import run as rollout
 

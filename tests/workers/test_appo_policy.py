@@ -56,13 +56,14 @@ def test_batched_policy_actions_and_mixing():
 def test_export_writes_weights_card_and_checksum(policy_registry):
     import json
 
-    from workers.policies import PolicyRegistry, sha256_file
+    from datasets.writer import sha256_of
+    from workers.policy_registry import PolicyRegistry
 
     reg = PolicyRegistry(policy_registry)
     assert reg.names() == ["tiny-expert"]
     card = reg.card("tiny-expert")
     policy = policy_registry / "tiny-expert" / "policy.pt"
-    assert card["sha256"] == sha256_file(policy) and card["frames_trained"] == 1234 and card["train_step"] == 7
+    assert card["sha256"] == sha256_of(policy) and card["frames_trained"] == 1234 and card["train_step"] == 7
     ev = card["evaluation"]
     assert ev["episodes"] == 3 == len(ev["returns"]) == len(ev["seeds"]) and len(set(ev["seeds"])) == 3
     assert ev["return_mean"] == pytest.approx(np.mean(ev["returns"]))

@@ -6,7 +6,8 @@ import numpy as np
 
 from workers.appo_policy import BatchedAppoPolicy
 from workers.evaluation import evaluate
-from workers.policies import PolicyRegistry, sha256_file
+from datasets.writer import sha256_of
+from workers.policy_registry import PolicyRegistry
 
 EXPERT = "deadly-corridor-appo"
 
@@ -14,7 +15,7 @@ EXPERT = "deadly-corridor-appo"
 def test_the_committed_expert_is_what_its_card_says():
     reg = PolicyRegistry()
     card = reg.card(EXPERT)
-    assert sha256_file(reg.root / EXPERT / "policy.pt") == card["sha256"]
+    assert sha256_of(reg.root / EXPERT / "policy.pt") == card["sha256"]
     net, _ = reg.load_net(EXPERT)  # checks the SHA-256 itself too
     result = evaluate(BatchedAppoPolicy(net, 5, seed=0, policy_id=EXPERT), episodes=10, seed=0, num_envs=5)
     # random play scores -0.47 on these episodes; this expert 18.95 over 100 (its card). A floor of 12 over 10

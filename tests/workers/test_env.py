@@ -77,7 +77,7 @@ def _sample_factory_env():
 def _expert_actions(seed: int) -> list[tuple[int, ...]]:
     """The committed expert's greedy actions in one episode that reaches the vest."""
     from workers.appo_policy import ActionMixing, BatchedAppoPolicy
-    from workers.policies import PolicyRegistry
+    from workers.policy_registry import PolicyRegistry
 
     net, _ = PolicyRegistry().load_net("deadly-corridor-appo")
     policy = BatchedAppoPolicy(net, 1, ActionMixing(greedy=True), seed=0, policy_id="expert")

@@ -15,7 +15,7 @@ from datasets import TrajectoryDataset, verify_dataset
 from datasets.manifest import Manifest
 from datasets.writer import sha256_of
 from workers.appo_policy import ActionMixing
-from workers.policies import PolicyRegistry
+from workers.policy_registry import PolicyRegistry
 from workers.rollout import RolloutConfig, run
 from workers.rollout_worker import SLOTS_PER_STREAM, STREAMS_PER_INCARNATION
 

@@ -4,8 +4,9 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path
 
-from services.api.deps import CatalogDep, Read, message
-from services.catalog import NAME_PATTERN
+from datasets.names import NAME_PATTERN
+from services.api.deps import CatalogDep, Read
+from services.errors import message
 
 router = APIRouter(tags=["datasets"])
 
@@ -21,7 +22,7 @@ def list_datasets(catalog: CatalogDep) -> list[dict]:
             s = catalog.dataset_summary(name)
             out.append({"name": name, "episodes": s["episodes"], "steps": s["steps"], "return": s["return"]})
         except DatasetError as exc:
-            out.append({"name": name, "error": str(exc)})
+            out.append({"name": name, "error": str(exc)})  # catalog errors name files relative to the home
     return out
 
 

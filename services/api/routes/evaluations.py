@@ -5,9 +5,10 @@ import dataclasses
 
 from fastapi import APIRouter
 
-from services.api.deps import CatalogDep, JobsDep, SettingsDep, StoreDep, Write, admit, error, job_routes, job_view, message
+from services.api.deps import CatalogDep, JobsDep, SettingsDep, StoreDep, Write, admit, error, job_routes, job_view
 from services.api.schemas import EvaluationRequest
 from services.catalog import Catalog
+from services.errors import message
 from services.settings import Settings
 
 router = APIRouter(tags=["evaluations"])

@@ -10,21 +10,18 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from starlette.concurrency import run_in_threadpool
 
 from datasets.schema import ACTION_NVEC, OBS_SHAPE
-from services.api.deps import JobId, Read, SessionsDep, SettingsDep, StoreDep, error, message
+from services.api.deps import CatalogDep, JobId, Read, SessionsDep, SettingsDep, StoreDep, error
 from services.api.schemas import ActRequest, SessionRequest, StepRequest
+from services.errors import message
 from services.sessions import FRAME_BYTES, action_json, decode_frame
 
 router = APIRouter(tags=["inference"])
 
 
-def _target(target_rtg) -> float | None:
-    return None if target_rtg == "auto" else float(target_rtg)
-
-
 @router.post("/v1/sessions", status_code=201, dependencies=Read)
 def open_session(req: SessionRequest, settings: SettingsDep, sessions: SessionsDep) -> dict:
     try:
-        session = sessions.open(req.model, target_rtg=_target(req.target_rtg), greedy=req.greedy, seed=req.seed)
+        session = sessions.open(req.model, target_rtg=req.target_rtg, greedy=req.greedy, seed=req.seed)
     except KeyError as exc:
         raise error(422, "model", message(exc)) from None
     return {"id": session.id, "model": session.model, "target_rtg": session.target_rtg, "ttl_s": settings.session_ttl_s,
@@ -70,18 +67,17 @@ def close_session(session_id: JobId, sessions: SessionsDep) -> dict:
 
 
 @router.post("/v1/act", dependencies=Read)
-def act(req: ActRequest, sessions: SessionsDep) -> dict:
+def act(req: ActRequest, catalog: CatalogDep) -> dict:
     """Stateless, for debugging: a Decision Transformer's action from a whole context."""
     # lazy: keeps start-up fast
-    import torch
+    from training.dt_player import act_on_context, resolve_target_rtg
 
     try:
-        model, weights = sessions.load(req.model)
+        dt, card = catalog.decision_transformer(req.model)
     except KeyError as exc:
         raise error(422, "model", message(exc)) from None
-    if model["kind"] != "decision-transformer":
-        raise error(422, "model", f"/v1/act takes a Decision Transformer; {req.model!r} is {model['kind']} (use a session)")
-    dt, _ = weights
+    except ValueError as exc:
+        raise error(422, "model", f"/v1/act takes a Decision Transformer; {exc} (use a session)") from None
     K = dt.cfg.context_len
     n = len(req.frames)
     if n > K:
@@ -91,24 +87,12 @@ def act(req: ActRequest, sessions: SessionsDep) -> dict:
     for i, a in enumerate(req.actions):
         if len(a) != len(ACTION_NVEC) or any(not 0 <= v < k for v, k in zip(a, ACTION_NVEC)):
             raise error(422, "actions", f"actions[{i}] = {a}: expected 4 sub-actions in ranges {ACTION_NVEC}")
-    if not all(np.isfinite(req.rewards)):
-        raise error(422, "rewards", "rewards must be finite")
     frames = np.stack([decode_frame(_b64(f, f"frames[{i}]")) for i, f in enumerate(req.frames)])
-    target = _target(req.target_rtg)
-    if target is None:
-        target = float(model["card"]["data"]["return"]["max"])
-    rtg = target - np.concatenate([[0.0], np.cumsum(req.rewards)])
-    actions = np.array(req.actions + [[0, 0, 0, 0]], np.int64)
-    with torch.inference_mode():
-        logits = dt(torch.tensor(rtg, dtype=torch.float32)[None, :, None], torch.from_numpy(frames)[None],
-                    torch.from_numpy(actions)[None], torch.tensor([[req.timestep]]), inference=True)[0, -1]
-    parts = torch.split(logits, ACTION_NVEC)
-    if req.greedy:
-        chosen = [int(p.argmax()) for p in parts]
-    else:
-        chosen = [int(torch.multinomial(torch.softmax(p, -1), 1)) for p in parts]
-    return {"model": req.model, "target_rtg": target, **action_json(chosen),
-            "probabilities": [torch.softmax(p, -1).tolist() for p in parts]}
+    target, _ = resolve_target_rtg(req.target_rtg, float(card["data"]["return"]["max"]))
+    chosen, probabilities = act_on_context(dt, frames, np.array(req.actions, np.int64).reshape(n - 1, len(ACTION_NVEC)),
+                                           np.array(req.rewards, np.float64), target_rtg=target, timestep=req.timestep,
+                                           greedy=req.greedy)
+    return {"model": req.model, "target_rtg": target, **action_json(chosen), "probabilities": probabilities}
 
 
 def _b64(text: str, field: str) -> bytes:

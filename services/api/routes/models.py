@@ -4,9 +4,11 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path
 
-from services.api.deps import CatalogDep, Read, StoreDep, message
+from datasets.names import NAME_PATTERN
+from services.api.deps import CatalogDep, Read, StoreDep
 from services.api.routes.evaluations import evaluation_view
-from services.catalog import NAME_PATTERN
+from services.catalog import CatalogError
+from services.errors import message
 
 router = APIRouter(tags=["models"])
 
@@ -22,6 +24,8 @@ def get_model(name: Annotated[str, Path(pattern=NAME_PATTERN)], catalog: Catalog
         return catalog.model(name)
     except KeyError as exc:
         raise HTTPException(404, message(exc)) from None
+    except CatalogError as exc:
+        raise HTTPException(409, f"model {name!r} cannot be read: {exc}") from None
 
 
 @router.get("/v1/models/{name}/evaluations", dependencies=Read)

@@ -3,8 +3,9 @@ of the newest model of a variant), each shown with its runs."""
 
 from fastapi import APIRouter, HTTPException, Response
 
-from services.api.deps import CatalogDep, JobId, Read, SchedulerDep, SettingsDep, StoreDep, Write, error, message
+from services.api.deps import CatalogDep, JobId, Read, SchedulerDep, SettingsDep, StoreDep, Write, error
 from services.api.schemas import ScheduleRequest
+from services.errors import message
 from services.schedules import Scheduler, parse_cron
 from services.store import Store
 

@@ -6,8 +6,9 @@ import secrets
 from fastapi import APIRouter
 
 from services.api.deps import (CatalogDep, JobsDep, SettingsDep, StoreDep, Write, active_names, error, job_routes, job_view,
-                               message, submit_named)
+                               submit_named)
 from services.api.schemas import TrainingRequest
+from services.errors import message
 
 router = APIRouter(tags=["trainings"])
 

@@ -24,6 +24,61 @@ from datasets.schema import ACTION_NVEC
 from training.models import DecisionTransformer
 
 
+AUTO = "auto"  # a target return-to-go that means "the best episode return of the training data"
+
+
+def resolve_target_rtg(target_rtg: float | str | None, data_return_max: float) -> tuple[float, str]:
+    """The initial return-to-go to play with, and where it comes from.
+
+    ``"auto"`` (or None) is the training data's best episode return, the thesis' choice; a number
+    is taken as given. The one place this is decided: the CLI, the jobs, the sessions, the
+    experiment and ``/v1/act`` all call it."""
+    if target_rtg is None or target_rtg == AUTO:
+        return float(data_return_max), "max episode return of the training data"
+    if isinstance(target_rtg, bool):
+        raise ValueError(f"target return-to-go must be a number or {AUTO!r}, got {target_rtg!r}")
+    try:
+        value = float(target_rtg)
+    except (TypeError, ValueError):
+        raise ValueError(f"target return-to-go must be a number or {AUTO!r}, got {target_rtg!r}") from None
+    if not np.isfinite(value):
+        raise ValueError(f"target return-to-go must be finite, got {target_rtg!r}")
+    return value, "given"
+
+
+def choose_actions(last_logits: torch.Tensor, greedy: bool, generator: torch.Generator | None = None) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """(b, 11) logits of the last step -> (b, 4) sub-actions (argmax or sampled) and the per-sub-action
+    probabilities."""
+    parts = torch.split(last_logits.float(), ACTION_NVEC, dim=-1)
+    probs = [torch.softmax(p, -1) for p in parts]
+    if greedy:
+        chosen = torch.stack([p.argmax(-1) for p in parts], -1)
+    else:
+        chosen = torch.stack([torch.multinomial(p, 1, generator=generator)[:, 0] for p in probs], -1)
+    return chosen, probs
+
+
+@torch.inference_mode()
+def act_on_context(model: DecisionTransformer, frames: np.ndarray, actions: np.ndarray, rewards: np.ndarray, *,
+                   target_rtg: float, timestep: int = 0, greedy: bool = True,
+                   generator: torch.Generator | None = None) -> tuple[list[int], list[list[float]]]:
+    """The action for the last of ``n`` frames, given the ``n - 1`` actions and rewards between them.
+
+    Stateless: one forward pass over the whole context (what ``/v1/act`` answers); the return-to-go
+    starts at ``target_rtg`` and drops by each reward, as in :class:`DecisionTransformerPolicy`."""
+    n = len(frames)
+    if not 1 <= n <= model.cfg.context_len:
+        raise ValueError(f"give 1 to {model.cfg.context_len} frames (the model's context), got {n}")
+    if len(actions) != n - 1 or len(rewards) != n - 1:
+        raise ValueError(f"give {n - 1} actions and {n - 1} rewards for {n} frames (one per frame but the last)")
+    rtg = target_rtg - np.concatenate([[0.0], np.cumsum(np.asarray(rewards, np.float64))])
+    a = np.concatenate([np.asarray(actions, np.int64).reshape(n - 1, len(ACTION_NVEC)), np.zeros((1, len(ACTION_NVEC)), np.int64)])
+    logits = model(torch.tensor(rtg, dtype=torch.float32)[None, :, None], torch.from_numpy(np.ascontiguousarray(frames))[None],
+                   torch.from_numpy(a)[None], torch.tensor([[int(timestep)]]), inference=True)[:, -1]
+    chosen, probs = choose_actions(logits, greedy, generator)
+    return chosen[0].tolist(), [p[0].tolist() for p in probs]
+
+
 class DecisionTransformerPolicy:
     def __init__(self, model: DecisionTransformer, num_envs: int, target_return: float, *, greedy: bool = False,
                  seed: int = 0, policy_id: str = "decision-transformer", device: str = "cpu"):
@@ -69,12 +124,7 @@ class DecisionTransformerPolicy:
             a = torch.from_numpy(np.stack([np.stack(self._actions[i]) for i in envs]))  # (b, L, 4)
             t = torch.tensor([[self._t[i][0]] for i in envs], dtype=torch.int64)  # (b, 1)
             logits = self.model(rtg.to(self.device), None, a.to(self.device), t.to(self.device), inference=True, states=states)
-            last = logits[:, -1].float().cpu()  # (b, 11)
-            parts = torch.split(last, ACTION_NVEC, dim=-1)
-            if self.greedy:
-                chosen = torch.stack([p.argmax(-1) for p in parts], -1)
-            else:
-                chosen = torch.stack([torch.multinomial(torch.softmax(p, -1), 1, generator=self.generator)[:, 0] for p in parts], -1)
+            chosen, _ = choose_actions(logits[:, -1].float().cpu(), self.greedy, self.generator)  # (b, 4)
             for row, i, action in zip(rows, envs, chosen.numpy()):
                 out[row] = action
                 self._actions[i][-1] = action
@@ -94,8 +144,8 @@ class DecisionTransformerSource:
     greedy: bool = False
 
     def __call__(self, num_envs: int, worker: int = 0) -> DecisionTransformerPolicy:
-        from training.train import load_model
+        from training.train import load_model_cached
 
-        model, cfg = load_model(Path(self.run_dir) / "model.pt")
+        model, cfg = load_model_cached(Path(self.run_dir) / "model.pt")
         return DecisionTransformerPolicy(model, num_envs, self.target_rtg, greedy=self.greedy, seed=self.seed * 1000 + worker,
                                          policy_id=f"dt-{cfg.model.variant}-{cfg.model.pe}")

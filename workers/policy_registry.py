@@ -11,13 +11,13 @@ from __future__ import annotations
 import datetime
 import json
 import os
-import re
 import shutil
 import tempfile
 from pathlib import Path
 
 import torch
 
+from datasets.names import NAME_RE, check_name
 from datasets.writer import sha256_of
 from workers.appo_policy import (
     ActionMixing,
@@ -29,7 +29,6 @@ from workers.appo_policy import (
 )
 from workers.env import ENV_ID, versions
 
-POLICY_NAME_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 REPO_REGISTRY = Path(__file__).resolve().parents[1] / "models" / "policies"
 
 
@@ -38,12 +37,10 @@ def default_registry() -> Path:
 
 
 def check_policy_name(name: str) -> str:
-    if not POLICY_NAME_RE.match(name):
-        raise ValueError(f"invalid policy name {name!r}: use 1-64 lower-case letters, digits, '_' or '-', starting with a letter or digit")
-    return name
+    return check_name("policy", name)
 
 
-sha256_file = sha256_of  # one implementation, in datasets; this name is the registry's
+_NETS: dict[tuple, AppoPolicyNet] = {}
 
 
 class PolicyRegistry:
@@ -53,11 +50,19 @@ class PolicyRegistry:
     def names(self) -> list[str]:
         if not self.root.is_dir():
             return []
-        return sorted(p.name for p in self.root.iterdir() if (p / "card.json").is_file() and POLICY_NAME_RE.match(p.name))
+        return sorted(p.name for p in self.root.iterdir() if (p / "card.json").is_file() and NAME_RE.fullmatch(p.name))
 
     def card(self, name: str) -> dict:
-        """The card of an exported policy; KeyError naming the known policies if there is none."""
-        return json.loads((self._dir(name) / "card.json").read_text())
+        """The card of an exported policy; KeyError naming the known policies if there is none,
+        ValueError naming the file if it is not a readable card."""
+        path = self._dir(name) / "card.json"
+        try:
+            card = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{path}: unreadable policy card ({type(exc).__name__}: {exc})") from None
+        if not isinstance(card, dict) or not {"name", "sha256", "evaluation"} <= set(card):
+            raise ValueError(f"{path}: malformed policy card (needs name, sha256 and evaluation)")
+        return card
 
     def cards(self) -> list[dict]:
         return [self.card(n) for n in self.names()]
@@ -73,11 +78,21 @@ class PolicyRegistry:
     def load_net(self, name: str) -> tuple[AppoPolicyNet, dict]:
         path = self._dir(name) / "policy.pt"
         card = self.card(name)
-        digest = sha256_file(path)
+        digest = sha256_of(path)
         if digest != card["sha256"]:
             raise ValueError(f"{path}: SHA-256 {digest[:16]}… differs from its card's {card['sha256'][:16]}…")
         net, _ = load_policy_net(path)
         return net, card
+
+    def load_net_cached(self, name: str) -> AppoPolicyNet:
+        """``load_net`` once per policy file version in this process (sessions open many players
+        of one policy). The network is in eval mode and shared: play with it, never train it."""
+        path = self._dir(name) / "policy.pt"
+        st = path.stat()
+        key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+        if key not in _NETS:
+            _NETS[key] = self.load_net(name)[0]
+        return _NETS[key]
 
     def policy_bytes(self, name: str) -> bytes:
         """The raw policy file (sent to rollout actors, which may run on other machines)."""
@@ -146,7 +161,7 @@ def export_checkpoint(
             "training": {"sample_factory_command_line": portable_command_line(sf_config), "seed": sf_config.get("seed"),
                          "num_workers": sf_config.get("num_workers"), "num_envs_per_worker": sf_config.get("num_envs_per_worker"),
                          "batch_size": sf_config.get("batch_size"), "rollout": sf_config.get("rollout")},
-            "sha256": sha256_file(staging / "policy.pt"),
+            "sha256": sha256_of(staging / "policy.pt"),
             "bytes": (staging / "policy.pt").stat().st_size,
             "versions": versions(),
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
