@@ -69,7 +69,7 @@ def percentiles(xs: list[float]) -> tuple[float, float]:
 def in_process(run_dir: Path, context: int, seconds: float) -> list[float]:
     import torch
 
-    from training.policy import DecisionTransformerPolicy
+    from training.dt_player import DecisionTransformerPolicy
     from training.train import load_model
 
     model, _ = load_model(run_dir / "model.pt")
