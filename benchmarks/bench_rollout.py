@@ -28,14 +28,14 @@ import psutil
 
 
 def _raw_worker(seconds: float, seed: int, out) -> None:
-    from workers.env import DeadlyCorridorEnv
+    from workers.env import ACTION_NVEC, DeadlyCorridorEnv
 
     env = DeadlyCorridorEnv()
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
     n, t = 0, time.perf_counter()
     while time.perf_counter() - t < seconds:
-        _, _, term, trunc, _ = env.step(rng.integers(0, (3, 3, 3, 2)))
+        _, _, term, trunc, _ = env.step(rng.integers(0, ACTION_NVEC))
         n += 1
         if term or trunc:
             env.reset()

@@ -14,6 +14,7 @@ import numpy as np
 from datasets.errors import DatasetError, ManifestError, ShardError
 from datasets.manifest import MANIFEST_NAME, Manifest
 from datasets.reader import DEFAULT_CHUNK_CACHE_MB, _Shard
+from datasets.schema import ACTION_NVEC
 from datasets.writer import sha256_of
 
 
@@ -64,7 +65,7 @@ def _check_episodes(shard: _Shard, report: VerifyReport) -> None:
     actions = shard.h5["steps/action"]
     for i in range(0, n, 65536):
         a = actions[i : i + 65536]
-        if (a < 0).any() or (a >= np.array([3, 3, 3, 2])).any():
+        if (a < 0).any() or (a >= np.array(ACTION_NVEC)).any():
             report.add(shard.path, f"actions out of range near step {i}")
             break
 

@@ -1,5 +1,8 @@
-"""The edges of corridor: the ``corridor`` command line (and, later, the REST service).
+"""The edges of corridor: the ``corridor`` command line (``cli``) and the REST service (``api``:
+FastAPI routers over the catalog of datasets and models, the SQLite ``store``, Ray-backed ``jobs``,
+evaluation ``schedules`` and inference ``sessions``), and the one ``policy_factory`` that turns a
+model name into a player for all of them.
 
 Values enter here, are validated once, become frozen configs, and go to the ``run`` functions of
-``workers`` and ``training``. Nothing imports ``services``.
+``workers``, ``training`` and ``experiments``. Nothing imports ``services``.
 """

@@ -1,18 +1,28 @@
-"""The ``corridor`` command line. Each subcommand builds a frozen config and calls ``run``."""
+"""The ``corridor`` command line. Each subcommand builds a frozen config and calls ``run``.
+
+Imports of the heavy parts stay inside the commands that use them, each such block marked
+``# lazy``: ``datasets`` (h5py, 0.35 s), ``workers`` and ``training`` (torch, 2.5 s), the server
+(FastAPI, 1 s) and its settings. So ``corridor --help`` or a mistyped option answers in 0.3 s, not
+3 s. Everything cheap is imported here, at the top.
+"""
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import sys
 import threading
+import time
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+from tqdm import tqdm
 
+from experiments.recipes import RECIPES
 from services.errors import message
 
 app = typer.Typer(help="corridor: data generation and offline training for ViZDoom Deadly Corridor.", no_args_is_help=True)
@@ -57,6 +67,7 @@ def dataset_info(
     as_json: Annotated[bool, typer.Option("--json", help="print JSON instead of text")] = False,
 ) -> None:
     """Episodes, steps, return statistics, size on disk, compression and provenance."""
+    # lazy
     from datasets import DatasetError, TrajectoryDataset
 
     try:
@@ -102,6 +113,7 @@ def dataset_verify(
     checksums: Annotated[bool, typer.Option(help="check every shard's SHA-256")] = True,
 ) -> None:
     """Check checksums, schema and episode boundaries; exit 1 naming each bad file."""
+    # lazy
     from datasets import verify_dataset
 
     report = verify_dataset(directory, checksums=checksums)
@@ -121,6 +133,7 @@ def dataset_export(
     format: Annotated[ExportFormat, typer.Option(help="export format")] = ExportFormat.minari,
 ) -> None:
     """Write the dataset in another library's format (Minari's HDF5 layout)."""
+    # lazy
     from datasets import DatasetError, TrajectoryDataset
     from datasets.minari_export import export_minari
     from workers.env import gym_env_spec
@@ -153,8 +166,7 @@ def rollout(
     registry: Annotated[Optional[Path], typer.Option(help="policy registry directory")] = None,
 ) -> None:
     """Play whole episodes with a policy on Ray actors and write them into a sharded dataset."""
-    from tqdm import tqdm
-
+    # lazy
     from datasets import DatasetError
     from workers.appo_policy import ActionMixing
     from workers.policy_registry import PolicyRegistry
@@ -208,6 +220,7 @@ def appo_train(
     seed: Annotated[Optional[int], typer.Option(help="Sample Factory seed")] = None,
 ) -> None:
     """Train APPO on doom_deadly_corridor with Sample Factory 2.1.1."""
+    # lazy
     from workers.appo import AppoTrainConfig, train
 
     try:
@@ -226,6 +239,7 @@ def appo_stop(
     timeout: Annotated[float, typer.Option(help="seconds to wait for the final checkpoint")] = 120.0,
 ) -> None:
     """Stop a running training: final checkpoint, then no process left behind."""
+    # lazy
     from workers.appo import stop
 
     try:
@@ -247,6 +261,7 @@ def appo_export(
     registry: Annotated[Optional[Path], typer.Option(help="policy registry directory")] = None,
 ) -> None:
     """Export a checkpoint as a policy (weights + config + card, no optimizer state) and evaluate it."""
+    # lazy
     from workers.policy_registry import PolicyRegistry, export_checkpoint
 
     try:
@@ -261,6 +276,7 @@ def appo_export(
 @app.command("policies")
 def policies(registry: Annotated[Optional[Path], typer.Option(help="policy registry directory")] = None) -> None:
     """List exported policies with their evaluation."""
+    # lazy
     from workers.policy_registry import PolicyRegistry
 
     for card in PolicyRegistry(registry).cards():
@@ -297,6 +313,7 @@ def train_dt(
     verify_checksums: Annotated[bool, typer.Option(help="check every shard's SHA-256 against the manifest before training")] = True,
 ) -> None:
     """Train a Decision Transformer (baseline, MAT or M-SAT) on a dataset."""
+    # lazy
     from datasets import DatasetError, TrajectoryDataset
     from training.config import preset_config
     from training.dt_player import resolve_target_rtg
@@ -326,6 +343,7 @@ def train_dt(
 
 def _epoch_evaluator(episodes: int, envs: int, target: float, seed: int):
     """Per-epoch evaluation for training: play the live model (training itself never imports workers)."""
+    # lazy
     from training.dt_player import DecisionTransformerPolicy
     from workers.evaluation import evaluate
 
@@ -353,8 +371,7 @@ def eval_cmd(
     summary: Annotated[bool, typer.Option(help="print one line instead of the JSON")] = False,
 ) -> None:
     """Play a Decision Transformer, the APPO expert or the random policy in the real environment (JSON result)."""
-    import os
-
+    # lazy
     from services.policy_factory import resolve
     from workers.evaluation import evaluate_parallel
 
@@ -382,8 +399,8 @@ def experiment_data(
     recipes: Annotated[Optional[Path], typer.Option(help="recipe file (default experiments/regimes.toml)")] = None,
 ) -> None:
     """Make a regime's dataset with one command; its manifest records the recipe (same recipe, same manifest hash)."""
+    # lazy
     from datasets import DatasetError, TrajectoryDataset
-    from experiments.recipes import RECIPES
     from experiments.recipes import regime as find_regime
     from workers.appo_policy import ActionMixing
     from workers.policy_registry import PolicyRegistry
@@ -408,7 +425,7 @@ def experiment_data(
 
 
 def _runner_config(name: str, data: Optional[Path], runs: Optional[Path], results: Path, recipes: Optional[Path], **kw):
-    from experiments.recipes import RECIPES
+    # lazy
     from experiments.recipes import experiment as find_experiment
     from experiments.runner import RunnerConfig
 
@@ -434,8 +451,9 @@ def experiment_run(
     recipes: Annotated[Optional[Path], typer.Option(help="recipe file (default experiments/regimes.toml)")] = None,
 ) -> None:
     """Train and evaluate every run of an experiment (resumable: stopped runs continue, finished ones are kept), then report."""
+    # lazy
     from datasets import DatasetError
-    from experiments.recipes import RECIPES, experiments
+    from experiments.recipes import experiments
     from experiments.report import write_index
     from experiments.runner import run
 
@@ -458,7 +476,8 @@ def experiment_report(
     recipes: Annotated[Optional[Path], typer.Option(help="recipe file (default experiments/regimes.toml)")] = None,
 ) -> None:
     """Rebuild every experiment's report and results/README.md from the committed result files alone."""
-    from experiments.recipes import RECIPES, experiments
+    # lazy
+    from experiments.recipes import experiments
     from experiments.report import write_index
 
     try:
@@ -476,9 +495,11 @@ def serve(
     ray_address: Annotated[Optional[str], typer.Option(help="Ray cluster to join (CORRIDOR_RAY_ADDRESS); default embedded")] = None,
 ) -> None:
     """Start the REST API (uvicorn, one worker): jobs, schedules, inference sessions."""
+    # lazy
     import uvicorn
     from pydantic import ValidationError
 
+    # lazy
     from services.api import create_app
     from services.settings import Settings
 
@@ -502,6 +523,7 @@ def models_import(
     home: Annotated[Optional[Path], typer.Option(help="the server's data root (default: CORRIDOR_HOME or ./var)")] = None,
 ) -> None:
     """Register a run trained with `corridor train` as a server model (copies its weights)."""
+    # lazy
     from services.catalog import Catalog
     from services.settings import Settings
 
@@ -524,10 +546,10 @@ def play(
     wait: Annotated[float, typer.Option(help="seconds to wait for the server to be ready")] = 0.0,
 ) -> None:
     """Play episodes here against a server: the environment runs locally, actions come from a session."""
-    import time
-
+    # lazy
     import httpx
 
+    # lazy
     from workers.env import DeadlyCorridorEnv
 
     logging.getLogger("httpx").setLevel(logging.WARNING)

@@ -30,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-log = logging.getLogger(__name__)
+from workers.env import SF_ENV_NAME
 
-SF_ENV_NAME = "doom_deadly_corridor"
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -100,6 +100,10 @@ def test_a_broken_manifest_or_card_does_not_take_a_listing_down(api, server, dat
     broken.mkdir()
     manifest = json.loads((home / "datasets" / data / "manifest.json").read_text())
     (broken / "manifest.json").write_text(json.dumps({**manifest, "shards": None}))
+    gappy = home / "datasets" / "gappy"  # a shard gone: listed as skipped, named relative to the home
+    shutil.copytree(home / "datasets" / data, gappy)
+    gone = sorted(gappy.glob("shard-*.h5"))[1]
+    gone.unlink()
     (home / "models" / "garbled").mkdir()
     (home / "models" / "garbled" / "card.json").write_text("{not json")
     (home / "models" / "hollow").mkdir()
@@ -112,6 +116,9 @@ def test_a_broken_manifest_or_card_does_not_take_a_listing_down(api, server, dat
         assert "datasets/nulls/manifest.json: malformed manifest" in listed["nulls"]["error"]
         r = api.get("/v1/datasets/nulls")
         assert r.status_code == 409 and "datasets/nulls/manifest.json" in r.json()["detail"]
+        r = api.get("/v1/datasets/gappy")
+        assert r.status_code == 200 and r.json()["skipped_shards"] == [f"datasets/gappy/{gone.name}: missing: listed in the "
+                                                                       "manifest but not on disk"], r.text
         r = api.get("/v1/models")
         assert r.status_code == 200
         models = {m["name"]: m for m in r.json()}
@@ -123,10 +130,12 @@ def test_a_broken_manifest_or_card_does_not_take_a_listing_down(api, server, dat
             assert r.status_code == 409 and f"models/{name}/card.json" in r.json()["detail"], r.text
             r = api.post("/v1/evaluations", json={"model": name})
             assert r.status_code == 409 and f"models/{name}/card.json" in r.text, r.text
-        for text in (api.get("/v1/datasets").text, api.get("/v1/models").text, api.get("/v1/datasets/nulls").text):
+        for text in (api.get("/v1/datasets").text, api.get("/v1/models").text, api.get("/v1/datasets/nulls").text,
+                     api.get("/v1/datasets/gappy").text):
             assert str(home) not in text  # no server path in a response
     finally:
         shutil.rmtree(broken)
+        shutil.rmtree(gappy)
         shutil.rmtree(home / "models" / "garbled")
         shutil.rmtree(home / "models" / "hollow")
 
