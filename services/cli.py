@@ -32,6 +32,9 @@ app.add_typer(dataset_app, name="dataset")
 app.add_typer(appo_app, name="appo")
 models_app = typer.Typer(help="Decision Transformer models the server knows.", no_args_is_help=True)
 app.add_typer(models_app, name="models")
+attention_app = typer.Typer(help="Look inside a Decision Transformer: value contributions, attention rollout, heatmaps.",
+                            invoke_without_command=True)
+app.add_typer(attention_app, name="attention")
 experiment_app = typer.Typer(help="The Table 6.3 study: data regimes, runs, report (experiments/regimes.toml).", no_args_is_help=True)
 app.add_typer(experiment_app, name="experiment")
 
@@ -355,6 +358,79 @@ def _epoch_evaluator(episodes: int, envs: int, target: float, seed: int):
         return {"return_mean": result.mean, "return_std": result.std, "vest_rate": result.vest_rate}
 
     return evaluate_epoch
+
+
+def _decision_transformer(model: str, home: Optional[Path], registry: Optional[Path], target_rtg: str):
+    """(run directory, name, target) of a Decision Transformer given as a run, its model.pt or a
+    model name the server's catalog knows; exits naming the problem otherwise."""
+    # lazy
+    from services.policy_factory import DT, resolve
+
+    path = Path(model)
+    try:
+        if path.exists() or "/" in model:
+            source, facts = resolve(model, seed=0, greedy=True, target_rtg=target_rtg, registry=registry)
+            name = facts.get("model", path.name)
+        else:
+            from services.catalog import Catalog
+            from services.settings import Settings
+
+            source, facts = Catalog(home if home is not None else Settings().home, registry).source(model, target_rtg=target_rtg)
+            name = model
+    except (KeyError, ValueError, FileNotFoundError) as exc:
+        _fail(message(exc) + " (a model is a training run directory, its model.pt, or a model name in CORRIDOR_HOME)", 2)
+    if source.kind != DT:
+        _fail(f"{model!r} is {facts.get('kind', source.kind)}: it has no attention to analyse; give a Decision Transformer", 2)
+    return Path(source.name), name, float(source.target_rtg)
+
+
+@attention_app.callback()
+def attention(
+    ctx: typer.Context,
+    model: Annotated[Optional[str], typer.Option(help="a training run directory, its model.pt, or a model name (CORRIDOR_HOME)")] = None,
+    out: Annotated[Optional[Path], typer.Option(help="directory to write the analysis to")] = None,
+    episodes: Annotated[int, typer.Option(help="seeded episodes to play and analyse")] = 2,
+    seed: Annotated[int, typer.Option(help="episode seed (the same episodes as `corridor eval --seed`)")] = 0,
+    target_rtg: Annotated[str, typer.Option(help="initial return-to-go, or 'auto' (the training data's best return)")] = "auto",
+    heatmap_steps: Annotated[int, typer.Option(help="steps of the last context shown in the heatmaps (at most the context)")] = 4,
+    home: Annotated[Optional[Path], typer.Option(help="the server's data root, for model names (default: CORRIDOR_HOME)")] = None,
+    registry: Annotated[Optional[Path], typer.Option(help="policy registry directory")] = None,
+) -> None:
+    """Play seeded episodes and write value contributions, attention rollout and heatmaps (JSON and PNG)."""
+    if ctx.invoked_subcommand is not None:
+        return
+    if model is None or out is None:
+        _fail("give --model and --out (or the subcommand `compare`; see --help)", 2)
+    # lazy
+    from services.analysis import AttentionConfig
+    from services.analysis import run as analyse
+
+    run_dir, name, target = _decision_transformer(model, home, registry, target_rtg)
+    try:
+        summary = analyse(AttentionConfig(run_dir, name, out, target, episodes=episodes, seed=seed, heatmap_steps=heatmap_steps))
+    except (ValueError, FileExistsError) as exc:
+        _fail(message(exc), 2)
+    for ep in summary["episodes"]:
+        typer.echo(f"episode {ep['episode']}: return {ep['return']:.2f}, {ep['length']} steps, {ep['outcome']}")
+    rollout = dict(zip(summary["types"], summary["rollout"]["values"]))
+    typer.echo(f"{name} ({summary['variant']}/{summary['pe']}), rollout by token type: "
+               + ", ".join(f"{k} {v:.2f}" for k, v in rollout.items()) + f" -> {out}")
+
+
+@attention_app.command("compare")
+def attention_compare(
+    analyses: Annotated[list[Path], typer.Argument(help="analysis directories written by `corridor attention --out`")],
+    out: Annotated[Path, typer.Option(help="directory for the side-by-side figures")],
+) -> None:
+    """Baseline, MAT and M-SAT side by side: one figure per measure (action tokens summed)."""
+    # lazy
+    from services.analysis import compare
+
+    try:
+        result = compare(analyses, out)
+    except FileNotFoundError as exc:
+        _fail(str(exc), 2)
+    typer.echo(f"compared {', '.join(result['models'])} -> {out}")
 
 
 @app.command("eval")

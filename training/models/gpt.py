@@ -93,13 +93,16 @@ class CausalSelfAttention(nn.Module):
         self.proj = nn.Linear(cfg.d_model, cfg.d_model)
         self.attn_pdrop = cfg.attn_pdrop
         self.resid_drop = Dropout(cfg.resid_pdrop)
+        self.record: list | None = None  # analysis (training.attention): a list that each forward appends to
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None) -> torch.Tensor:
         B, T, C = x.shape
         q, k, v = self.qkv(x).split(C, dim=2)
         q, k, v = (t.view(B, T, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))  # (B, nh, T, hs)
         dropout = self.attn_pdrop if self.training else 0.0
-        if dropout > 0.0 and x.device.type == "cpu":
+        if self.record is not None:
+            y = self._recorded_attention(q, k, v, attn_mask)
+        elif dropout > 0.0 and x.device.type == "cpu":
             y = attention_with_dropout(q, k, v, attn_mask, dropout)
         elif attn_mask is None:
             y = F.scaled_dot_product_attention(q, k, v, dropout_p=dropout, is_causal=True)
@@ -107,6 +110,19 @@ class CausalSelfAttention(nn.Module):
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout)
         y = y.transpose(1, 2).contiguous().view(B, T, C)  # (B, T, C)
         return self.resid_drop(self.proj(y))
+
+    def _recorded_attention(self, q, k, v, attn_mask):
+        """The analysis path (eval mode, no dropout): attention written out, and recorded per head:
+        the weights (B, nh, T, T) and the norm of each key's value after the output projection,
+        ||v_j W_O^h|| (B, nh, T) (Kobayashi et al. 2020: a key's contribution is alpha_ij times it)."""
+        B, nh, T, hs = q.shape
+        scores = (q.float() @ k.float().transpose(-2, -1)) / math.sqrt(hs)
+        allowed = torch.ones(T, T, dtype=torch.bool, device=q.device).tril() if attn_mask is None else attn_mask
+        weights = torch.softmax(scores.masked_fill(~allowed, float("-inf")), dim=-1)  # (B, nh, T, T)
+        w_o = self.proj.weight.float().view(-1, nh, hs)  # (C, nh, hs): the head-h slice of the output projection
+        value_out = torch.einsum("bhjd,chd->bhjc", v.float(), w_o)  # (B, nh, T, C)
+        self.record.append({"weights": weights.detach(), "value_norms": value_out.norm(dim=-1).detach()})
+        return (weights @ v.float()).to(v.dtype)
 
 
 class Block(nn.Module):

@@ -1,0 +1,268 @@
+"""``corridor attention``: play seeded episodes with a Decision Transformer and look inside it.
+
+For every step of every episode, the context the model acted on (its last K steps) goes through
+the analysis forward pass of ``training.attention``; for the query that the action is read at
+(the step's state token) this records, per layer, the value contributions by token type and, over
+all layers, the attention rollout by token type (thesis Figures 6.11-6.13 and 6.15). For the last
+context of each episode it keeps every layer's and head's weights over its last few steps as
+labelled heatmaps (Figures 6.19-6.24). Each episode gets ``episode_<k>/analysis.json`` (the
+numbers behind its figures) and three PNGs; ``summary.json`` holds the episode means, which
+``compare`` sets side by side for several models.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+SUMMARY = "summary.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class AttentionConfig:
+    run_dir: Path
+    """training run directory (model.pt, data.json)"""
+    model: str
+    """the name it is reported under"""
+    out: Path
+    """directory to write (must not exist, or be empty)"""
+    target_rtg: float
+    """initial return-to-go (already resolved from 'auto')"""
+    episodes: int = 2
+    seed: int = 0
+    heatmap_steps: int = 4
+    """steps of the last context shown in the heatmaps"""
+    greedy: bool = True
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.heatmap_steps < 1:
+            raise ValueError(f"heatmap-steps must be >= 1, got {self.heatmap_steps}")
+
+
+def _play(model, target: float, engine_seed: int, greedy: bool, seed: int):
+    """One episode with the model: its frames, actions and rewards."""
+    from training.dt_player import DecisionTransformerPolicy
+    from workers.env import DeadlyCorridorEnv
+
+    policy = DecisionTransformerPolicy(model, 1, target, greedy=greedy, seed=seed)
+    env = DeadlyCorridorEnv()
+    try:
+        obs, _ = env.reset(seed=engine_seed)
+        frames, actions, rewards, info, done = [], [], [], {}, False
+        while not done:
+            frames.append(np.asarray(obs))
+            action = policy.act(np.asarray(obs)[None], np.array([0]))[0]
+            obs, reward, terminated, truncated, info = env.step(tuple(int(a) for a in action))
+            policy.observe(0, reward)
+            actions.append(action)
+            rewards.append(reward)
+            done = terminated or truncated
+    finally:
+        env.close()
+    return np.stack(frames), np.stack(actions).astype(np.int64), np.array(rewards, np.float64), info.get("outcome")
+
+
+def analyze_episode(model, frames: np.ndarray, actions: np.ndarray, rewards: np.ndarray, target: float, heatmap_steps: int) -> dict:
+    """The analysis of one played episode (see the module docstring)."""
+    import torch
+
+    from training.attention import analysis_forward, by_type, rollout, token_labels, token_types, type_index, value_contributions
+
+    cfg = model.cfg
+    K, tps, n_types = cfg.context_len, cfg.tokens_per_step, len(token_types(cfg))
+    if heatmap_steps > K:
+        raise ValueError(f"heatmap-steps {heatmap_steps} is longer than the model's context of {K} steps")
+    with torch.inference_mode():
+        states = model.encode_states(torch.from_numpy(frames)[None])  # (1, n, C), each frame once
+    rtg = target - np.concatenate([[0.0], np.cumsum(rewards)[:-1]])  # before each step
+    vc_by_step, rollout_by_step, heatmaps = [], [], None
+    n = len(frames)
+    for t in range(n):
+        start = max(0, t - K + 1)
+        a = actions[start : t + 1].copy()
+        a[-1] = 0  # the action being chosen is not in the context
+        _, weights, value_norms = analysis_forward(
+            model, torch.tensor(rtg[start : t + 1], dtype=torch.float32)[None, :, None], None, torch.from_numpy(a)[None],
+            torch.tensor([[start]]), states=states[:, start : t + 1])
+        w, v = weights[:, 0].numpy(), value_norms[:, 0].numpy()  # (L, H, T, T), (L, H, T)
+        T = w.shape[-1]
+        types = type_index(cfg, T)
+        vc_by_step.append(value_contributions(w, v, T - 1, types, n_types))
+        rollout_by_step.append(by_type(rollout(w)[T - 1], types, n_types))
+        if t == n - 1:
+            steps = t + 1 - start
+            h = min(heatmap_steps, steps)
+            first = (steps - h) * tps
+            heatmaps = {"labels": token_labels(cfg, start + steps - h, h), "weights": w[:, :, first:, first:]}
+    return {
+        "types": token_types(cfg),
+        "timesteps": list(range(n)),
+        "value_contributions": np.stack(vc_by_step),  # (n, L, n_types)
+        "rollout": np.stack(rollout_by_step),  # (n, n_types)
+        "heatmaps": heatmaps,
+    }
+
+
+def _rounded(x, digits: int = 4):
+    return np.round(np.asarray(x, dtype=np.float64), digits).tolist()
+
+
+def run(config: AttentionConfig) -> dict:
+    """Play ``episodes`` seeded episodes, analyse each, write the files; returns the summary."""
+    from training.train import load_model
+    from workers.episodes import episode_seed
+    from workers.evaluation import EVAL_SEED_STREAM
+
+    out = Path(config.out)
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out} is not empty; choose a new --out")
+    model, cfg = load_model(Path(config.run_dir) / "model.pt")
+    if config.heatmap_steps > cfg.model.context_len:
+        raise ValueError(f"heatmap-steps {config.heatmap_steps} is longer than the model's context of {cfg.model.context_len} steps")
+    out.mkdir(parents=True, exist_ok=True)
+    episodes, vcs, rolls = [], [], []
+    for k in range(config.episodes):
+        engine_seed = episode_seed(config.seed, EVAL_SEED_STREAM, k)  # the episodes `corridor eval --seed` plays
+        frames, actions, rewards, outcome = _play(model, config.target_rtg, engine_seed, config.greedy, config.seed * 1000 + k)
+        result = analyze_episode(model, frames, actions, rewards, config.target_rtg, config.heatmap_steps)
+        record = {"episode": k, "engine_seed": int(engine_seed), "return": float(rewards.sum()), "length": len(rewards),
+                  "outcome": outcome}
+        folder = out / f"episode_{k:03d}"
+        folder.mkdir()
+        (folder / "analysis.json").write_text(json.dumps({
+            **record, "model": config.model, "variant": cfg.model.variant, "pe": cfg.model.pe, "types": result["types"],
+            "timesteps": result["timesteps"],
+            "value_contributions": {"layout": "[timestep][layer][type]", "values": _rounded(result["value_contributions"])},
+            "rollout": {"layout": "[timestep][type]", "discard_ratio": 0.9, "values": _rounded(result["rollout"])},
+            "heatmaps": {"layout": "[layer][head][query][key]", "labels": result["heatmaps"]["labels"],
+                         "values": _rounded(result["heatmaps"]["weights"])},
+        }))
+        figures(result, folder, title=f"{config.model} ({cfg.model.variant}/{cfg.model.pe}), episode {k}")
+        episodes.append(record)
+        vcs.append(result["value_contributions"].mean(axis=0))
+        rolls.append(result["rollout"].mean(axis=0))
+    summary = {"model": config.model, "variant": cfg.model.variant, "pe": cfg.model.pe, "target_rtg": config.target_rtg,
+               "seed": config.seed, "greedy": config.greedy, "types": analyze_types(cfg), "episodes": episodes,
+               "value_contributions": {"layout": "[layer][type], mean over steps and episodes", "values": _rounded(np.mean(vcs, axis=0))},
+               "rollout": {"layout": "[type], mean over steps and episodes", "values": _rounded(np.mean(rolls, axis=0))}}
+    (out / SUMMARY).write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def analyze_types(cfg) -> list[str]:
+    from training.attention import token_types
+
+    return token_types(cfg.model)
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def figures(result: dict, folder: Path, title: str) -> None:
+    plt = _plt()
+    types, vc, roll = result["types"], result["value_contributions"], result["rollout"]
+    n, L, _ = vc.shape
+    cols = min(L, 4)
+    rows = -(-L // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows), squeeze=False, sharex=True, sharey=True)
+    for layer in range(L):
+        ax = axes[layer // cols][layer % cols]
+        ax.stackplot(np.arange(n), vc[:, layer, :].T, labels=types)
+        ax.set_title(f"layer {layer + 1}", fontsize=9)
+        ax.set_ylim(0, 1)
+    for ax in axes.flat[L:]:
+        ax.axis("off")
+    axes[0][0].legend(fontsize=7, loc="lower left")
+    fig.suptitle(f"value contributions by token type at the action's query\n{title}", fontsize=10)
+    fig.supxlabel("episode step")
+    fig.tight_layout()
+    fig.savefig(folder / "value_contributions.png", dpi=90)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 3))
+    for j, name in enumerate(types):
+        ax.plot(np.arange(n), roll[:, j], label=name)
+    ax.set_xlabel("episode step")
+    ax.set_ylabel("rollout attribution")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=7, ncol=len(types))
+    ax.set_title(f"attention rollout (discard 0.9) by token type\n{title}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(folder / "rollout.png", dpi=90)
+    plt.close(fig)
+
+    maps, labels = result["heatmaps"]["weights"], result["heatmaps"]["labels"]
+    L, H = maps.shape[:2]
+    fig, axes = plt.subplots(L, H, figsize=(2.2 * H, 2.2 * L), squeeze=False)
+    for layer in range(L):
+        for head in range(H):
+            ax = axes[layer][head]
+            ax.imshow(maps[layer, head], cmap="viridis", vmin=0, vmax=1)
+            ax.set_xticks(range(len(labels)), labels, rotation=90, fontsize=5)
+            ax.set_yticks(range(len(labels)), labels, fontsize=5)
+            ax.set_title(f"L{layer + 1} H{head + 1}", fontsize=7)
+    fig.suptitle(f"attention weights over the last context's last steps\n{title}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(folder / "heatmaps.png", dpi=90)
+    plt.close(fig)
+
+
+def compare(analyses: list[Path], out: Path) -> dict:
+    """One figure per measure with the models of several analyses side by side (action tokens summed)."""
+    plt = _plt()
+    summaries = []
+    for d in analyses:
+        path = Path(d) / SUMMARY
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: not an analysis directory (write one with `corridor attention --out`)")
+        summaries.append(json.loads(path.read_text()))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    groups = ["rtg", "state", "actions"]
+
+    def grouped(values: np.ndarray, types: list[str]) -> np.ndarray:  # [..., type] -> [..., rtg/state/actions]
+        return np.stack([values[..., types.index("rtg")], values[..., types.index("state")],
+                         values[..., [i for i, t in enumerate(types) if t.startswith("a")]].sum(axis=-1)], axis=-1)
+
+    table = {}
+    fig, axes = plt.subplots(1, len(summaries), figsize=(3.5 * len(summaries), 3), squeeze=False, sharey=True)
+    for ax, s in zip(axes[0], summaries):
+        vc = grouped(np.array(s["value_contributions"]["values"]), s["types"])  # (L, 3)
+        bottom = np.zeros(len(vc))
+        for j, g in enumerate(groups):
+            ax.bar(np.arange(1, len(vc) + 1), vc[:, j], bottom=bottom, label=g)
+            bottom += vc[:, j]
+        ax.set_title(f"{s['model']} ({s['variant']}/{s['pe']})", fontsize=9)
+        ax.set_xlabel("layer")
+        table[s["model"]] = {"variant": s["variant"], "pe": s["pe"], "value_contributions": _rounded(vc),
+                             "rollout": _rounded(grouped(np.array(s["rollout"]["values"]), s["types"]))}
+    axes[0][0].set_ylabel("value contribution")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "compare_value_contributions.png", dpi=90)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(1.8 * len(summaries) + 2, 3))
+    width = 0.8 / len(groups)
+    for j, g in enumerate(groups):
+        ax.bar(np.arange(len(summaries)) + j * width, [table[s["model"]]["rollout"][j] for s in summaries], width, label=g)
+    ax.set_xticks(np.arange(len(summaries)) + width, [f"{s['model']}\n{s['variant']}" for s in summaries], fontsize=8)
+    ax.set_ylabel("rollout attribution")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "compare_rollout.png", dpi=90)
+    plt.close(fig)
+    result = {"groups": groups, "models": table, "analyses": [str(Path(d).name) for d in analyses]}
+    (out / "compare.json").write_text(json.dumps(result, indent=2))
+    return result
