@@ -445,17 +445,26 @@ def eval_cmd(
     out: Annotated[Optional[Path], typer.Option(help="write the JSON result here too")] = None,
     registry: Annotated[Optional[Path], typer.Option(help="policy registry directory")] = None,
     summary: Annotated[bool, typer.Option(help="print one line instead of the JSON")] = False,
+    record: Annotated[int, typer.Option(help="keep the first K episodes as videos (step, sub-actions, running return)")] = 0,
+    record_to: Annotated[Path, typer.Option(help="directory for the videos of --record")] = Path("replays"),
 ) -> None:
     """Play a Decision Transformer, the APPO expert or the random policy in the real environment (JSON result)."""
     # lazy
     from services.policy_factory import resolve
     from workers.evaluation import evaluate_parallel
 
+    if not 0 <= record <= episodes:
+        _fail(f"--record must be between 0 and the {episodes} episodes, got {record}", 2)
     try:
         source, extra = resolve(model, seed=seed, greedy=greedy, target_rtg=target_rtg, registry=registry)
-        result = evaluate_parallel(source, episodes, seed=seed, workers=min(workers, os.cpu_count() or 1), num_envs=envs)
+        result = evaluate_parallel(source, episodes, seed=seed, workers=min(workers, os.cpu_count() or 1), num_envs=envs,
+                                   record=record)
     except (ValueError, KeyError) as exc:
         _fail(message(exc) + " (a model is a training run directory, 'random' or an exported policy name)", 2)
+    if record:
+        from services.replay import write_recordings  # lazy
+
+        extra["recordings"] = [str(record_to / name) for name in write_recordings(result.recordings, record_to)]
     text = json.dumps({**result.to_json(), **extra, "greedy": greedy}, indent=2)
     if out is not None:
         out.write_text(text)

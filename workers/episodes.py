@@ -70,7 +70,7 @@ class BatchedEpisodes:
         policy: BatchedPolicy,
         seed_of: Callable[[int], int],
         *,
-        record: bool = True,
+        record: bool | Callable[[int], bool] = True,
         max_episodes: int | None = None,
     ):
         if num_envs < 1:
@@ -104,7 +104,8 @@ class BatchedEpisodes:
         self._returns[i] = 0.0
         self._lengths[i] = 0
         epsilon = self.policy.episode_epsilon(i) if hasattr(self.policy, "episode_epsilon") else float("nan")
-        self._buffers[i] = EpisodeBuffer(seed=seed, policy_id=self.policy.policy_id, epsilon=epsilon) if self.record else None
+        keep = self.record(k) if callable(self.record) else self.record
+        self._buffers[i] = EpisodeBuffer(seed=seed, policy_id=self.policy.policy_id, epsilon=epsilon) if keep else None
 
     @property
     def done(self) -> bool:
@@ -123,7 +124,7 @@ class BatchedEpisodes:
         finished = []
         for j, i in enumerate(idx.tolist()):
             next_obs, reward, terminated, truncated, info = self.envs[i].step(actions[j])
-            if self.record:
+            if self._buffers[i] is not None:
                 self._buffers[i].add(self.obs[i].copy(), actions[j], reward, next_obs, terminated, truncated)
             self.policy.observe(i, reward)
             self._returns[i] += reward

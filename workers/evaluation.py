@@ -25,6 +25,7 @@ class EvalResult:
     lengths: list[int]
     outcomes: list[str]
     seeds: list[int]
+    recordings: list = dataclasses.field(default_factory=list)  # EpisodeBuffer of the first ``record`` episodes, in order
 
     @property
     def mean(self) -> float:
@@ -57,37 +58,44 @@ class EvalResult:
 EVAL_SEED_STREAM = 1_000_003  # evaluation episodes never reuse data-generation seeds (streams 0..W)
 
 
-def _play(policy: BatchedPolicy, indices: list[int], seed: int, num_envs: int) -> list:
-    """Play the episodes with these indices (episode k always has the same engine seed)."""
+def _play(policy: BatchedPolicy, indices: list[int], seed: int, num_envs: int, record: int = 0) -> list:
+    """Play the episodes with these indices (episode k always has the same engine seed); the steps
+    of those with index below ``record`` are kept."""
     runner = BatchedEpisodes(
         min(num_envs, len(indices)), policy, lambda j: episode_seed(seed, EVAL_SEED_STREAM, indices[j]),
-        record=False, max_episodes=len(indices),
+        record=(lambda j: indices[j] < record) if record else False, max_episodes=len(indices),
     )
-    return [(indices[e.index], e.episode_return, e.length, e.outcome, e.seed) for e in runner.run_to_end()]
+    return [(indices[e.index], e.episode_return, e.length, e.outcome, e.seed, e.buffer) for e in runner.run_to_end()]
 
 
 def _result(policy_id: str, episodes: int, seed: int, rows: list) -> EvalResult:
-    rows = sorted(rows)
+    rows = sorted(rows, key=lambda r: r[0])
     return EvalResult(policy_id=policy_id, episodes=episodes, seed=seed, returns=[r[1] for r in rows],
-                      lengths=[r[2] for r in rows], outcomes=[r[3] for r in rows], seeds=[r[4] for r in rows])
+                      lengths=[r[2] for r in rows], outcomes=[r[3] for r in rows], seeds=[r[4] for r in rows],
+                      recordings=[r[5] for r in rows if r[5] is not None])
 
 
-def evaluate(policy: BatchedPolicy, episodes: int, seed: int = 0, num_envs: int = 8) -> EvalResult:
+def evaluate(policy: BatchedPolicy, episodes: int, seed: int = 0, num_envs: int = 8, record: int = 0) -> EvalResult:
+    """``record``: keep the frames, actions and rewards of the first ``record`` episodes (``recordings``)."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    return _result(policy.policy_id, episodes, seed, _play(policy, list(range(episodes)), seed, num_envs))
+    if not 0 <= record <= episodes:
+        raise ValueError(f"record must be between 0 and the {episodes} episodes, got {record}")
+    return _result(policy.policy_id, episodes, seed, _play(policy, list(range(episodes)), seed, num_envs, record))
 
 
-def _play_slice(make_policy: Callable[[int, int], BatchedPolicy], worker: int, indices: list[int], seed: int, num_envs: int):
+def _play_slice(make_policy: Callable[[int, int], BatchedPolicy], worker: int, indices: list[int], seed: int, num_envs: int,
+                record: int = 0):
     import torch
 
     torch.set_num_threads(1)
     policy = make_policy(min(num_envs, len(indices)), worker)
-    return policy.policy_id, _play(policy, indices, seed, num_envs)
+    return policy.policy_id, _play(policy, indices, seed, num_envs, record)
 
 
 def evaluate_parallel(
-    make_policy: Callable[[int, int], BatchedPolicy], episodes: int, seed: int = 0, workers: int = 1, num_envs: int = 8
+    make_policy: Callable[[int, int], BatchedPolicy], episodes: int, seed: int = 0, workers: int = 1, num_envs: int = 8,
+    record: int = 0,
 ) -> EvalResult:
     """Episodes split over ``workers`` processes; ``make_policy(num_envs, worker)`` must be picklable.
 
@@ -95,10 +103,13 @@ def evaluate_parallel(
     a sampling policy's own random draws differ with the split."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if not 0 <= record <= episodes:
+        raise ValueError(f"record must be between 0 and the {episodes} episodes, got {record}")
     workers = max(1, min(workers, episodes))
     if workers == 1:
-        return evaluate(make_policy(num_envs, 0), episodes, seed, num_envs)
+        return evaluate(make_policy(num_envs, 0), episodes, seed, num_envs, record)
     slices = [list(range(w, episodes, workers)) for w in range(workers)]
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        parts = list(pool.map(_play_slice, [make_policy] * workers, range(workers), slices, [seed] * workers, [num_envs] * workers))
+        parts = list(pool.map(_play_slice, [make_policy] * workers, range(workers), slices, [seed] * workers, [num_envs] * workers,
+                              [record] * workers))
     return _result(parts[0][0], episodes, seed, [row for _, rows in parts for row in rows])

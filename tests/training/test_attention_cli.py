@@ -74,3 +74,31 @@ def test_attention_refuses_what_it_cannot_analyse_and_writes_nothing(tiny_runs, 
         assert "Traceback" not in proc.stderr and not out.exists()
     proc = run_cli("attention", "compare", tmp_path, "--out", tmp_path / "c", check=False)
     assert proc.returncode == 2 and "not an analysis directory" in proc.stderr
+
+
+def test_eval_records_the_first_episodes_as_videos_of_what_was_seen(tiny_runs, tmp_path):
+    import av
+
+    from workers.env import DeadlyCorridorEnv
+
+    videos = tmp_path / "replays"
+    result = json.loads(run_cli("eval", "--model", tiny_runs / "msat", "--episodes", "3", "--seed", "1", "--record", "2",
+                                "--record-to", videos).stdout)
+    assert result["recordings"] == [str(videos / "episode_0.mp4"), str(videos / "episode_1.mp4")]
+    env = DeadlyCorridorEnv()
+    try:
+        for k in range(2):
+            with av.open(str(videos / f"episode_{k}.mp4")) as container:
+                stream = container.streams.video[0]
+                assert stream.codec_context.name == "h264" and (stream.width, stream.height) == (512, 328)
+                frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+            assert len(frames) == result["lengths"][k]  # one video frame per step
+            first, _ = env.reset(seed=result["seeds"][k])  # the episode's own first observation, scaled up 4x
+            seen = np.repeat(np.repeat(np.transpose(first, (1, 2, 0)), 4, 0), 4, 1).astype(np.float64)
+            assert np.abs(frames[0][:288].astype(np.float64) - seen).mean() < 8  # H.264 is lossy, not another frame
+            assert frames[0][288:].mean() < 60  # the dark text strip underneath
+    finally:
+        env.close()
+    proc = run_cli("eval", "--model", "random", "--episodes", "2", "--record", "3", "--record-to", tmp_path / "x", check=False)
+    assert proc.returncode == 2 and "--record must be between 0 and the 2 episodes" in proc.stderr
+    assert not (tmp_path / "x").exists()
