@@ -62,6 +62,7 @@ class RolloutProgress:
     cancelled: bool = False
     started: float = dataclasses.field(default_factory=time.time)
     worker_pids: dict[int, int] = dataclasses.field(default_factory=dict)
+    worker_nodes: dict[int, str] = dataclasses.field(default_factory=dict)  # Ray node id of each worker's actor
 
     @property
     def mean_return(self) -> float:
@@ -206,6 +207,7 @@ class _WorkerState:
     incarnation: int = 0
     actor: Any = None
     pid_ref: Any = None
+    node_ref: Any = None
 
     @property
     def slots(self) -> range:
@@ -225,7 +227,7 @@ def _run_on_ray(config, spec, dataset, progress, commit, on_progress, stop) -> N
     def start(st: _WorkerState) -> None:
         st.base = st.committed
         st.actor = RemoteWorker.remote(*worker_args(config, spec_ref, st.index, st.incarnation, st.quota - st.committed))
-        st.pid_ref = st.actor.pid.remote()
+        st.pid_ref, st.node_ref = st.actor.pid.remote(), st.actor.node_id.remote()
         in_flight[st.actor.run_chunk.remote(config.chunk_steps)] = st
 
     def bury(st: _WorkerState, exc: Exception) -> None:
@@ -289,8 +291,9 @@ def _run_on_ray(config, spec, dataset, progress, commit, on_progress, stop) -> N
                 st.committed += sum(s.steps for s in shards)
                 if st.pid_ref is not None:
                     try:
-                        progress.worker_pids[st.index] = ray.get(st.pid_ref, timeout=5)
-                        st.pid_ref = None
+                        pid, node = ray.get([st.pid_ref, st.node_ref], timeout=5)
+                        progress.worker_pids[st.index], progress.worker_nodes[st.index] = pid, node
+                        st.pid_ref = st.node_ref = None
                     except ray.exceptions.RayError:
                         pass
                 if on_progress is not None:

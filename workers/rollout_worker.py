@@ -130,6 +130,12 @@ class RolloutWorker:
     def pid(self) -> int:
         return os.getpid()
 
+    def node_id(self) -> str:
+        """The Ray node this worker runs on (only meaningful as a Ray actor)."""
+        import ray
+
+        return ray.get_runtime_context().get_node_id()
+
     def _open(self) -> ShardWriter:
         if self._writer is None:
             self._writer = ShardWriter(self.directory, slots_of(self.stream)[self._seq], self.codec, self.codec_level)
