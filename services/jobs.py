@@ -67,11 +67,29 @@ def evaluation_job(p: dict, report: Callable[[dict], None], stop: Callable[[], b
 
     source = PolicySource(**p["source"])
     report({"episodes": p["episodes"], "state": "playing"})
-    result = evaluate_parallel(source, p["episodes"], seed=p["seed"], workers=p["workers"], num_envs=p["envs"])
-    return {**result.to_json(), **p["facts"], "seed": p["seed"]}
+    record = int(p.get("record") or 0)
+    result = evaluate_parallel(source, p["episodes"], seed=p["seed"], workers=p["workers"], num_envs=p["envs"], record=record)
+    out = {**result.to_json(), **p["facts"], "seed": p["seed"]}
+    if record:
+        from services.replay import write_recordings
+
+        report({"episodes": p["episodes"], "state": "writing videos"})
+        out["recordings"] = write_recordings(result.recordings, Path(p["recordings_dir"]))  # file names only
+    return out
 
 
-JOB_FUNCTIONS = {"rollout": rollout_job, "training": training_job, "evaluation": evaluation_job}
+def analysis_job(p: dict, report: Callable[[dict], None], stop: Callable[[], bool]) -> dict:
+    from services.analysis import AttentionConfig
+    from services.analysis import run as analyse
+
+    report({"episodes": p["episodes"], "state": "playing and analysing"})
+    summary = analyse(AttentionConfig(Path(p["run_dir"]), p["model"], Path(p["out"]), p["target_rtg"], episodes=p["episodes"],
+                                      seed=p["seed"], heatmap_steps=p["heatmap_steps"]))
+    files = sorted(str(f.relative_to(p["out"])) for f in Path(p["out"]).rglob("*") if f.is_file())
+    return {**summary, "files": files}
+
+
+JOB_FUNCTIONS = {"rollout": rollout_job, "training": training_job, "evaluation": evaluation_job, "analysis": analysis_job}
 COOPERATIVE = {"rollout", "training"}  # stop() is honoured (whole episodes / a checkpoint kept); others are killed
 
 

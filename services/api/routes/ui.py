@@ -1,0 +1,169 @@
+"""The dashboard at ``/ui``: one static page and the HTML fragments it loads.
+
+Server-rendered (Jinja2) fragments and server-side SVG charts, fetched by ~80 lines of plain
+JavaScript (``static/app.js``) that send the bearer token as a header: no CDN, no build step, no
+charting library; a page is a few KB. The page asks for a token once and keeps it in
+``sessionStorage``; it never goes in a URL (media are fetched with the header, as blobs). The
+fragments need the read scope; controls that change anything (cancel, submit) are rendered only
+for a write token, and the API checks the scope again when they are used.
+"""
+
+import datetime
+import json
+from pathlib import Path as FilePath
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, HTTPException, Path
+from fastapi.responses import FileResponse, HTMLResponse
+from jinja2 import Environment, FileSystemLoader, select_autoescape
+
+from datasets.names import NAME_PATTERN
+from services.api import charts
+from services.api.deps import CatalogDep, JobId, SettingsDep, StoreDep, read_scope
+from services.errors import message
+
+HERE = FilePath(__file__).resolve().parents[1]
+TEMPLATES = Environment(loader=FileSystemLoader(HERE / "templates"), autoescape=select_autoescape(["html"]))
+Scope = Annotated[str, Depends(read_scope)]
+
+router = APIRouter(include_in_schema=False)
+
+
+def _page(name: str, **context) -> HTMLResponse:
+    return HTMLResponse(TEMPLATES.get_template(name).render(**context))
+
+
+def _when(t: float | None) -> str:
+    return datetime.datetime.fromtimestamp(t, datetime.timezone.utc).strftime("%Y-%m-%d %H:%M:%S") if t else ""
+
+
+@router.get("/ui")
+def dashboard() -> HTMLResponse:
+    """The page itself holds no data: everything it shows is fetched with the token."""
+    return _page("shell.html")
+
+
+@router.get("/ui/static/app.js")
+def script() -> FileResponse:
+    return FileResponse(HERE / "static" / "app.js", media_type="text/javascript")
+
+
+@router.get("/ui/fragments/models")
+def models_fragment(scope: Scope, catalog: CatalogDep, store: StoreDep) -> HTMLResponse:
+    evaluations = store.jobs("evaluation", state="succeeded", limit=10_000)
+    models = []
+    for m in catalog.models():
+        mine = sorted((j for j in evaluations if j["params"]["request"]["model"] == m["name"]), key=lambda j: j["finished"] or 0)
+        history = None
+        if mine:
+            t0 = mine[0]["finished"]
+            xs = [(j["finished"] - t0) / 60 for j in mine]
+            ys = [j["result"]["return_mean"] for j in mine]
+            marks = [(x, y) for x, y, j in zip(xs, ys, mine) if j["schedule_id"]]
+            history = charts.lines([(xs, ys, "return")], f"evaluations of {m['name']} (diamonds: scheduled)",
+                                   f"minutes since {_when(t0)} UTC", marks)
+        models.append({**m, "history": history})
+    return _page("models.html", models=models)
+
+
+@router.get("/ui/fragments/evaluations")
+def evaluations_fragment(scope: Scope, store: StoreDep) -> HTMLResponse:
+    rows = [{**j, "model": j["params"]["request"]["model"], "request": j["params"]["request"], "created_text": _when(j["created"])}
+            for j in store.jobs("evaluation", limit=200)]
+    return _page("evaluations.html", evaluations=rows, can_write=scope == "write")
+
+
+@router.get("/ui/fragments/evaluations/{job_id}")
+def evaluation_fragment(job_id: JobId, scope: Scope, store: StoreDep) -> HTMLResponse:
+    job = store.job(job_id, "evaluation")
+    if job is None:
+        raise HTTPException(404, "no evaluation job with that id")
+    e = {**job, "model": job["params"]["request"]["model"], "request": job["params"]["request"]}
+    result = job["result"] or {}
+    histogram = charts.histogram(result.get("returns", []), "per-episode returns", "return") if result else ""
+    return _page("evaluation.html", e=e, histogram=histogram, replays=range(len(result.get("recordings") or [])),
+                 can_write=scope == "write")
+
+
+@router.get("/ui/fragments/datasets")
+def datasets_fragment(scope: Scope, catalog: CatalogDep) -> HTMLResponse:
+    # lazy: keeps start-up fast
+    from datasets import DatasetError
+
+    rows = []
+    for name in catalog.dataset_names():
+        try:
+            s = catalog.dataset_summary(name)
+            rows.append({"name": name, "episodes": s["episodes"], "steps": s["steps"], "return": s["return"]})
+        except DatasetError as exc:
+            rows.append({"name": name, "error": str(exc)})
+    return _page("datasets.html", datasets=rows)
+
+
+@router.get("/ui/fragments/datasets/{name}")
+def dataset_fragment(name: Annotated[str, Path(pattern=NAME_PATTERN)], scope: Scope, catalog: CatalogDep) -> HTMLResponse:
+    from datasets import DatasetError, TrajectoryDataset
+
+    try:
+        summary = catalog.dataset_summary(name)
+        with TrajectoryDataset.open(catalog.dataset_path(name), strict=False) as ds:
+            returns, lengths = ds.episode_returns.tolist(), ds.episode_lengths.tolist()
+    except KeyError as exc:
+        raise HTTPException(404, message(exc)) from None
+    except DatasetError as exc:
+        raise HTTPException(409, f"dataset {name!r} cannot be read: {catalog.relative(str(exc))}") from None
+    return _page("dataset.html", d=summary, returns=charts.histogram(returns, "episode returns", "return"),
+                 lengths=charts.histogram(lengths, "episode lengths", "steps"))
+
+
+def _progress_text(job: dict) -> str:
+    p = job["result"] or job["progress"] or {}
+    if job["kind"] == "rollout":
+        return f"{p.get('steps', 0)} / {job['params']['request']['steps']} steps, {p.get('episodes', 0)} episodes"
+    metrics = p.get("metrics", p)
+    if "step" in metrics:
+        return f"step {metrics['step']} / {metrics.get('total_steps', '?')}, loss {metrics.get('loss', float('nan')):.3f}"
+    return ""
+
+
+@router.get("/ui/fragments/jobs")
+def jobs_fragment(scope: Scope, store: StoreDep, settings: SettingsDep) -> HTMLResponse:
+    from training.train import LOSS_CURVE, read_curve  # lazy: keeps start-up fast
+
+    groups, active = [], False
+    for kind, key in (("rollout", "dataset"), ("training", "name")):
+        rows = []
+        for j in store.jobs(kind, limit=50):
+            curve = None
+            if kind == "training":
+                path = settings.home / "models" / j["params"]["name"] / LOSS_CURVE
+                if path.is_file():
+                    points = read_curve(path)
+                    curve = charts.lines([([p["step"] for p in points], [p["loss"] for p in points], "loss")],
+                                         f"loss of {j['params']['name']}", "step")
+            rows.append({**j, "name": j["params"]["request"].get(key) or j["params"].get(key), "progress_text": _progress_text(j),
+                         "curve": curve})
+            active |= j["state"] in ("queued", "running")
+        groups.append((kind, rows))
+    return _page("jobs.html", groups=groups, can_write=scope == "write", active=active)
+
+
+@router.get("/ui/fragments/attention")
+def attention_fragment(scope: Scope, store: StoreDep) -> HTMLResponse:
+    rows = []
+    for j in store.jobs("analysis", limit=100):
+        result = j["result"] or {}
+        rows.append({**j, "request": j["params"]["request"],
+                     "rollout": list(zip(result.get("types", []), (result.get("rollout") or {}).get("values", [])))})
+    return _page("attention.html", analyses=rows, can_write=scope == "write",
+                 active=any(r["state"] in ("queued", "running") for r in rows))
+
+
+@router.get("/ui/fragments/attention/{job_id}")
+def analysis_fragment(job_id: JobId, scope: Scope, store: StoreDep) -> HTMLResponse:
+    job = store.job(job_id, "analysis")
+    if job is None:
+        raise HTTPException(404, "no analysis job with that id")
+    files = (job["result"] or {}).get("files", [])
+    figures = [f for f in files if f.endswith(".png")]
+    return _page("analysis.html", a={**job, "request": job["params"]["request"]}, figures=figures, data=json.dumps(files))
