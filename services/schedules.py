@@ -24,19 +24,31 @@ from services.store import Store
 
 log = logging.getLogger(__name__)
 UTC = datetime.timezone.utc
+MUST_FIRE_WITHIN = datetime.timedelta(days=5 * 366)
+"""a cron expression that matches no time this soon (day 31 of February, say) is refused"""
 
 
-def parse_cron(expr: str) -> CronTrigger:
-    """A 5-field crontab expression (UTC); ValueError saying what is expected."""
+def parse_cron(expr: str, *, must_fire: bool = True) -> CronTrigger:
+    """A 5-field crontab expression (UTC); ValueError saying what is expected, or (``must_fire``) that
+    it never fires: no time within 5 years matches it (APScheduler takes day AND weekday)."""
     try:
-        return CronTrigger.from_crontab(expr, timezone=UTC)
+        trigger = CronTrigger.from_crontab(expr, timezone=UTC)
     except (ValueError, TypeError) as exc:
         raise ValueError(f"cron {expr!r} does not parse ({exc}); expected 5 fields 'minute hour day month weekday', e.g. '0 3 * * *'") from None
+    if must_fire:
+        now = datetime.datetime.now(UTC)
+        probe = CronTrigger.from_crontab(expr, timezone=UTC)
+        probe.end_date = now + MUST_FIRE_WITHIN  # bounds the search (without it, to the year 9999)
+        if probe.get_next_fire_time(None, now) is None:
+            raise ValueError(f"cron {expr!r} never fires: no time within 5 years matches it (e.g. day 31 of February); "
+                             "check the day, month and weekday fields")
+    return trigger
 
 
-def trigger_for(spec: dict, start: float):
+def trigger_for(spec: dict, start: float, *, must_fire: bool = False):
+    """The trigger of a schedule; a stored one is loaded as it is (``must_fire`` is for new ones)."""
     if spec.get("cron"):
-        return parse_cron(spec["cron"])
+        return parse_cron(spec["cron"], must_fire=must_fire)
     return IntervalTrigger(seconds=spec["interval_s"], start_date=datetime.datetime.fromtimestamp(start, UTC), timezone=UTC)
 
 
@@ -73,7 +85,7 @@ class Scheduler:
         self._aps.add_job(func, IntervalTrigger(seconds=seconds, timezone=UTC), id=job_id, replace_existing=True)
 
     def add(self, spec: dict) -> dict:
-        trigger_for(spec, time.time())  # refuse a bad trigger before storing it
+        trigger_for(spec, time.time(), must_fire=True)  # refuse a bad trigger before storing it
         schedule_id = self.store.add_schedule(spec, time.time())
         schedule = self.store.schedule(schedule_id)
         self._add(schedule)

@@ -9,10 +9,13 @@ import time
 from pathlib import Path
 
 from fastapi import FastAPI, HTTPException, Request
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from prometheus_client import CollectorRegistry, Histogram
 from prometheus_client.core import GaugeMetricFamily
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import compile_path
 
 from services.api import routes
 from services.api.routes.evaluations import evaluation_params
@@ -93,8 +96,31 @@ class _BodyTooLarge(HTTPException):
         super().__init__(413, f"request body larger than {limit} bytes (settings: max_body_bytes)")
 
 
+_UNPARSABLE_BODY = "There was an error parsing the body"  # FastAPI's 400 for a JSON body it cannot decode (not UTF-8)
+
+
+async def _http_error(request: Request, exc: StarletteHTTPException):
+    """FastAPI's own handler, with two corrections. A 405's ``Allow`` lists every method of the path
+    (Starlette names only those of the first route that matched: the GET of a path that also takes
+    POST, say). A body that is not UTF-8 is invalid JSON like any other: 422 ``json_invalid``, as
+    FastAPI answers a syntax error, not an undocumented 400."""
+    if exc.status_code == 405:
+        methods = {m.upper() for template, ops in request.app.openapi()["paths"].items()
+                   if compile_path(template)[0].match(request.url.path) for m in ops}
+        if methods:
+            methods |= {"HEAD"} if "GET" in methods else set()
+            exc = StarletteHTTPException(405, exc.detail, headers={**(exc.headers or {}), "Allow": ", ".join(sorted(methods))})
+    if exc.status_code == 400 and exc.detail == _UNPARSABLE_BODY:
+        return JSONResponse({"detail": [{"loc": ["body"], "msg": "the body is not valid JSON (not UTF-8 text)",
+                                         "type": "json_invalid"}]}, status_code=422)
+    return await http_exception_handler(request, exc)
+
+
 async def _session_error(request: Request, exc: SessionError):
-    return JSONResponse({"detail": str(exc)}, status_code=exc.status)
+    detail = str(exc)
+    if exc.status == 422:  # a frame of the wrong size: a 422's detail is always the list of where and what
+        detail = [{"loc": ["body"], "msg": detail, "type": "value_error"}]
+    return JSONResponse({"detail": detail}, status_code=exc.status)
 
 
 async def _catalog_error(request: Request, exc: CatalogError):
@@ -105,6 +131,35 @@ async def _catalog_error(request: Request, exc: CatalogError):
 async def _validation_error(request: Request, exc: RequestValidationError):
     detail = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in exc.errors()]
     return JSONResponse({"detail": detail}, status_code=422)
+
+
+def _openapi_with_settings(app: FastAPI, settings: Settings) -> None:
+    """The generated document, with the request bounds that come from settings written into it (the
+    server refuses beyond them, 422, so the schema says where they are), and with links from each
+    creating POST to the routes of what it created (the ``id`` of its response is their path id)."""
+    generate = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            doc = generate()
+            paths, schemas = doc["paths"], doc["components"]["schemas"]
+            for collection, param in (("rollouts", "job_id"), ("trainings", "job_id"), ("evaluations", "job_id"),
+                                      ("schedules", "schedule_id"), ("sessions", "session_id")):
+                created = next(r for s, r in paths[f"/v1/{collection}"]["post"]["responses"].items() if s.startswith("2"))
+                created["links"] = {op["operationId"]: {"operationId": op["operationId"], "parameters": {param: "$response.body#/id"}}
+                                    for path, ops in paths.items() if path.startswith(f"/v1/{collection}/{{{param}}}")
+                                    for op in ops.values()}
+            rollout = schemas["RolloutRequest"]["properties"]
+            rollout["steps"]["maximum"] = settings.max_rollout_steps
+            rollout["workers"]["maximum"] = settings.max_rollout_workers
+            for name in ("EvaluationRequest", "ScheduleRequest"):
+                schemas[name]["properties"]["episodes"]["maximum"] = settings.max_eval_episodes
+            interval = next(s for s in schemas["ScheduleRequest"]["properties"]["interval_s"]["anyOf"] if s.get("type") == "number")
+            interval.pop("exclusiveMinimum", None)
+            interval["minimum"] = settings.min_schedule_interval_s
+        return app.openapi_schema
+
+    app.openapi = openapi
 
 
 def recover_dataset(store: Store, job: dict) -> None:
@@ -224,6 +279,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.settings, app.state.metrics, app.state.ready = settings, metrics, False
     app.add_middleware(_Guard, max_body=settings.max_body_bytes, metrics=metrics)
 
+    app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(SessionError, _session_error)
     app.add_exception_handler(CatalogError, _catalog_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
@@ -236,4 +292,5 @@ def create_app(settings: Settings) -> FastAPI:
     app.include_router(routes.evaluations.router)
     app.include_router(routes.schedules.router)
     app.include_router(routes.inference.router)
+    _openapi_with_settings(app, settings)
     return app

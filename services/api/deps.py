@@ -1,6 +1,7 @@
 """What the routers share: the services on ``app.state`` as ``Annotated`` dependencies, the bearer-token
-scopes (``Read``, ``Write``), the ``JobId`` path type, 4xx helpers, the job queue's admission and
-name reservation, and the list/get/cancel routes every kind of job has."""
+scopes (``Read``, ``Write``), the ``JobId`` path type, 4xx helpers and the documented error responses
+(``errors``), the job queue's admission and name reservation, and the list/get/cancel routes every
+kind of job has."""
 
 import secrets
 import threading
@@ -9,6 +10,7 @@ from typing import Annotated, Callable, Literal, Optional
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from services.api.schemas import ErrorResponse
 from services.catalog import Catalog
 from services.jobs import JobManager
 from services.schedules import Scheduler
@@ -80,6 +82,24 @@ JobId = Annotated[str, Path(pattern=r"^[0-9a-f]{16}$", description="a job id")]
 
 
 # --- errors --------------------------------------------------------------------------------------
+ERROR_STATUSES = {
+    401: "missing or unknown bearer token",
+    403: "the token's scope is 'read'; this route needs 'write'",
+    404: "no such resource",
+    409: "the name is taken, or a stored file of it (a model card, a dataset) cannot be read",
+    410: "the session is closed or expired",
+    413: "request body larger than settings: max_body_bytes",
+    415: "content-type is neither application/octet-stream nor application/json",
+    422: "the request is not valid: `detail` lists each field and what is wrong",
+    429: "the job queue or the session limit is full; try again later",
+}
+
+
+def errors(*statuses: int) -> dict[int | str, dict]:
+    """The ``responses=`` of a route: each of its error statuses, all with the one ``ErrorResponse`` body."""
+    return {status: {"model": ErrorResponse, "description": ERROR_STATUSES[status]} for status in statuses}
+
+
 def error(status: int, field: str | None, message: str) -> HTTPException:
     if field is None:
         return HTTPException(status, message)
@@ -126,15 +146,16 @@ def job_routes(router: APIRouter, kind: str, collection: str, view: Callable[[di
     The routes take their tag from ``router`` (one router per collection).
     """
 
-    @router.get(f"/v1/{collection}", dependencies=Read, name=f"list_{collection}")
+    @router.get(f"/v1/{collection}", dependencies=Read, name=f"list_{collection}", responses=errors(401, 422))
     def list_jobs(store: StoreDep, state_: StateFilter = None) -> list[dict]:
         return [view(j) for j in store.jobs(kind, state=state_)]
 
-    @router.get(f"/v1/{collection}/{{job_id}}", dependencies=Read, name=f"get_{kind}")
+    @router.get(f"/v1/{collection}/{{job_id}}", dependencies=Read, name=f"get_{kind}", responses=errors(401, 404, 422))
     def get_job(job_id: JobId, store: StoreDep) -> dict:
         return view(store.job(job_id, kind))
 
-    @router.delete(f"/v1/{collection}/{{job_id}}", dependencies=Write, name=f"cancel_{kind}")
+    @router.delete(f"/v1/{collection}/{{job_id}}", dependencies=Write, name=f"cancel_{kind}",
+                   responses=errors(401, 403, 404, 422))
     def cancel_job(job_id: JobId, store: StoreDep, jobs: JobsDep) -> dict:
         """Cancel: a rollout commits its whole episodes, a training keeps a checkpoint, an evaluation is stopped."""
         view(store.job(job_id, kind))  # 404 if there is none

@@ -1,40 +1,153 @@
-"""The API's pydantic request models and the constrained field types they share (names, variants, seeds)."""
+"""The API's pydantic models: the requests (strict: no coercion between JSON types), the bounded
+training overrides, the constrained field types they share (names, variants, seeds, integers, finite
+numbers) and the one error body of every error response."""
 
 from typing import Annotated, Literal, Optional, Union
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_serializer, model_validator
+from pydantic import Strict as StrictMode
+from pydantic_core import PydanticCustomError
 
 from datasets.names import NAME_PATTERN
-from datasets.schema import OBS_SHAPE
+from datasets.schema import ACTION_NVEC, OBS_SHAPE
 from services.sessions import FRAME_BYTES
+
+
+def _not_bool_or_str(value):
+    if isinstance(value, (bool, str)):
+        raise PydanticCustomError("int_type", "Input should be a valid integer")
+    return value
+
+
+def Integer(**bounds):  # noqa: N802 - a type
+    """A bounded JSON integer: an int, or a number with no fractional part (``2.0`` is an integer to
+    JSON Schema, so to the documented schema); never a string or a boolean."""
+    return Annotated[int, Field(**bounds), StrictMode(False), BeforeValidator(_not_bool_or_str)]
+
+
+def Real(**bounds):  # noqa: N802 - a type
+    """A bounded finite JSON number (an integer stands for it; NaN and infinities do not)."""
+    return Annotated[float, Field(allow_inf_nan=False, **bounds)]
+
 
 Name = Annotated[str, Field(pattern=NAME_PATTERN, max_length=64, description="1-64 of [a-z0-9_-], starting with a letter or digit")]
 Variant = Literal["baseline", "mat", "msat"]
 PE = Literal["standard", "none", "action-fourier"]
 Preset = Literal["tiny", "cpu", "thesis"]
-Finite = Annotated[float, Field(ge=-1e4, le=1e4, allow_inf_nan=False)]
+Finite = Real(ge=-1e4, le=1e4)
 Target = Union[Finite, Literal["auto"]]
-Seed = Annotated[int, Field(ge=0, le=2**31 - 1)]
+Seed = Integer(ge=0, le=2**31 - 1)
+Base64 = Annotated[str, Field(json_schema_extra={"format": "byte"})]  # decoded (422 if it is not base64) by the routes
+SubActions = Annotated[list[Integer()], Field(json_schema_extra={  # checked by /v1/act, which names the action
+    "minItems": len(ACTION_NVEC), "maxItems": len(ACTION_NVEC),
+    "prefixItems": [{"type": "integer", "minimum": 0, "maximum": n - 1} for n in ACTION_NVEC]})]
+Probability = Real(ge=0, le=1)
+MAX_BATCH_STEPS = 65_536
+"""a training batch holds at most this many steps (batch_size x context_len): 1.8 GB of uint8 frames"""
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """Unknown fields are refused, and so is every coercion between JSON types: ``"10"`` is not an
+    integer, ``true`` not a number, ``0`` not a boolean (an integer still stands for a number, and
+    ``2.0`` for an integer, as in JSON Schema)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
+# --- errors --------------------------------------------------------------------------------------
+class ValidationItem(BaseModel):
+    loc: list[Union[str, int]] = Field(description="where: ['body', field, ...], ['query', name] or ['path', name]")
+    msg: str
+    type: str
+
+
+class ErrorResponse(BaseModel):
+    """The body of every error response: `detail` is a message, or the list of what is wrong where
+    (always so for 422, and for a 409 on a taken name)."""
+
+    detail: Union[str, list[ValidationItem]]
+
+
+class Readiness(BaseModel):
+    """/readyz: 200 when every check holds, else 503."""
+
+    status: Literal["ready", "not ready"]
+    checks: dict[str, bool]
+
+
+# --- requests ------------------------------------------------------------------------------------
 class RolloutRequest(Strict):
     dataset: Name = Field(description="name of the dataset to create")
     policy: str = Field("deadly-corridor-appo", max_length=64, description="an exported APPO policy or 'random'")
-    steps: int = Field(ge=1, description="whole-episode steps to commit at least")
-    workers: int = Field(2, ge=0, description="Ray rollout actors (0: one worker inside the job)")
-    envs_per_worker: int = Field(4, ge=1, le=64)
+    steps: Integer(ge=1) = Field(description="whole-episode steps to commit at least (at most settings: max_rollout_steps)")
+    workers: Integer(ge=0) = Field(2, description="Ray rollout actors (0: one worker inside the job; at most settings: "
+                                                  "max_rollout_workers)")
+    envs_per_worker: Integer(ge=1, le=64) = 4
     seed: Seed = 0
     greedy: bool = False
-    temperature: float = Field(1.0, gt=0, le=100)
-    epsilon: float = Field(0.0, ge=0, le=1)
-    episode_epsilons: list[Annotated[float, Field(ge=0, le=1)]] = Field(
+    temperature: Real(gt=0, le=100) = 1.0
+    epsilon: Probability = 0.0
+    episode_epsilons: list[Probability] = Field(
         default_factory=list, max_length=16, description="each episode draws its epsilon from these (exclusive with epsilon)")
     codec: Literal["zstd", "lz4", "gzip", "none"] = "zstd"
-    shard_steps: int = Field(20_000, ge=16, le=1_000_000, description="a worker starts a new shard after this many steps")
+    shard_steps: Integer(ge=16, le=1_000_000) = Field(20_000, description="a worker starts a new shard after this many steps")
+
+
+# TrainConfig/ModelConfig fields that a request sets elsewhere, or that are the server's to choose
+_NOT_OVERRIDES = {
+    "variant": "'variant' is a request field, not an override",
+    "pe": "'pe' is a request field, not an override",
+    "seed": "'seed' is a request field, not an override",
+    "device": "'device' is the server's to choose (settings: training_gpus), not an override",
+    "betas": "'betas' is not an override the API takes (the preset's AdamW betas are used)",
+    "model": "'model' is not an override: give its fields (n_layer, d_model, ...) directly",
+}
+
+
+class TrainingOverrides(Strict):
+    """Fields of the preset's TrainConfig/ModelConfig to change, each bounded; an absent (or null) one
+    keeps the preset's value. How they combine is checked too: d_model divisible by n_head, and
+    batch_size x context_len at most MAX_BATCH_STEPS."""
+
+    # ModelConfig
+    n_layer: Optional[Integer(ge=1, le=24)] = Field(None, description="transformer blocks")
+    n_head: Optional[Integer(ge=1, le=32)] = Field(None, description="attention heads per block (d_model must be divisible by it)")
+    d_model: Optional[Integer(ge=8, le=1024)] = Field(None, description="token width")
+    context_len: Optional[Integer(ge=1, le=200)] = Field(None, description="K: steps per context window")
+    max_timestep: Optional[Integer(ge=1, le=100_000)] = Field(None, description="size of the global timestep embedding")
+    embd_pdrop: Optional[Real(ge=0, lt=1)] = Field(None, description="embedding dropout")
+    resid_pdrop: Optional[Real(ge=0, lt=1)] = Field(None, description="residual dropout")
+    attn_pdrop: Optional[Real(ge=0, lt=1)] = Field(None, description="attention dropout")
+    # TrainConfig
+    batch_size: Optional[Integer(ge=1, le=4096)] = Field(None, description=f"context windows per batch (batch_size x context_len "
+                                                                           f"at most {MAX_BATCH_STEPS:,})")
+    learning_rate: Optional[Real(gt=0, le=1)] = Field(None, description="peak learning rate")
+    weight_decay: Optional[Real(ge=0, le=1)] = Field(None, description="AdamW weight decay")
+    grad_clip: Optional[Real(gt=0, le=1000)] = Field(None, description="gradient-norm clip")
+    warmup: Optional[Integer(ge=0, le=10_000_000)] = Field(None, description="warmup length, in warmup_unit")
+    warmup_unit: Optional[Literal["steps", "tokens"]] = Field(None, description="optimizer steps, or tokens (action labels)")
+    epochs: Optional[Integer(ge=1, le=1000)] = Field(None, description="passes over the (capped) dataset")
+    max_timesteps: Optional[Integer(ge=1, le=100_000_000)] = Field(None, description="train on at most this many dataset steps")
+    sampler_mode: Optional[Literal["dt-atari", "episode"]] = Field(None, description="how context windows are drawn")
+    in_memory: Optional[bool] = Field(None, description="load the dataset's frames into memory first")
+    bf16: Optional[Literal["auto", "on", "off"]] = Field(None, description="bf16 autocast ('auto': where it runs natively)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _known_keys(cls, data):
+        """An unknown key is refused naming it and the valid ones (before the per-field checks)."""
+        if isinstance(data, dict):
+            for key in data:
+                if key in _NOT_OVERRIDES:
+                    raise ValueError(_NOT_OVERRIDES[key])
+                if key not in cls.model_fields:
+                    raise ValueError(f"unknown setting {key!r}; settings are {', '.join(sorted(cls.model_fields))}")
+        return data
+
+    @model_serializer(mode="wrap")
+    def _given_only(self, handler):
+        """Only the overrides given: what ``preset_config(**overrides)`` takes, and what the job records."""
+        return {k: v for k, v in handler(self).items() if v is not None}
 
 
 class TrainingRequest(Strict):
@@ -44,23 +157,32 @@ class TrainingRequest(Strict):
     preset: Preset = "cpu"
     seed: Seed = 0
     name: Optional[Name] = Field(None, description="model name (default: <variant>-<pe>-<random>)")
-    overrides: dict[str, Union[bool, int, float, str]] = Field(default_factory=dict, description="any TrainConfig/ModelConfig field")
+    overrides: TrainingOverrides = Field(default_factory=TrainingOverrides, description="bounded TrainConfig/ModelConfig fields")
 
 
 class EvaluationRequest(Strict):
     model: Name
-    episodes: int = Field(10, ge=1)
+    episodes: Integer(ge=1) = Field(10, description="at most settings: max_eval_episodes")
     target_rtg: Target = "auto"
     seed: Seed = 0
     greedy: bool = False
 
 
+def _exactly_one(a: str, a_type: str, b: str, b_type: str) -> dict:
+    """JSON Schema for "exactly one of a and b" (the other absent or null)."""
+    return {"oneOf": [{"required": [a], "properties": {a: {"type": a_type}, b: {"type": "null"}}},
+                      {"required": [b], "properties": {b: {"type": b_type}, a: {"type": "null"}}}]}
+
+
 class ScheduleRequest(Strict):
+    model_config = ConfigDict(json_schema_extra={"allOf": [_exactly_one("model", "string", "latest_variant", "string"),
+                                                           _exactly_one("cron", "string", "interval_s", "number")]})
+
     model: Optional[Name] = Field(None, description="a model name; or give latest_variant")
     latest_variant: Optional[Variant] = Field(None, description="evaluate the newest Decision Transformer of this variant")
-    cron: Optional[str] = Field(None, max_length=100, description="5-field crontab, UTC; or give interval_s")
-    interval_s: Optional[float] = Field(None, gt=0, le=366 * 86400)
-    episodes: int = Field(10, ge=1)
+    cron: Optional[str] = Field(None, max_length=100, description="5-field crontab, UTC, firing within 5 years; or give interval_s")
+    interval_s: Optional[Real(gt=0, le=366 * 86400)] = Field(None, description="at least settings: min_schedule_interval_s")
+    episodes: Integer(ge=1) = Field(10, description="at most settings: max_eval_episodes")
     target_rtg: Target = "auto"
     seed: Seed = 0
 
@@ -81,16 +203,16 @@ class SessionRequest(Strict):
 
 
 class StepRequest(Strict):
-    frame: str = Field(description=f"base64 of {FRAME_BYTES} bytes: uint8 {'x'.join(map(str, OBS_SHAPE))} CHW")
-    reward: float = Field(0.0, description="scaled reward of the previous action (ignored on the first step)", allow_inf_nan=False,
-                          ge=-1e4, le=1e4)
+    frame: Base64 = Field(description=f"base64 of {FRAME_BYTES} bytes: uint8 {'x'.join(map(str, OBS_SHAPE))} CHW")
+    reward: Finite = Field(0.0, description="scaled reward of the previous action (ignored on the first step)")
 
 
 class ActRequest(Strict):
     model: Name
-    frames: list[str] = Field(min_length=1, max_length=200, description="base64 frames, oldest first")
-    actions: list[list[int]] = Field(default_factory=list, description="the actions taken after each frame but the last")
+    frames: list[Base64] = Field(min_length=1, max_length=200, description="base64 frames, oldest first (at most the model's context)")
+    actions: list[SubActions] = Field(default_factory=list, description="the actions taken after each frame but the last "
+                                                                        "(turn, move, strafe, attack)")
     rewards: list[Finite] = Field(default_factory=list, description="the reward of each of those actions")
     target_rtg: Target = "auto"
-    timestep: int = Field(0, ge=0, le=100_000, description="episode step of the first frame")
+    timestep: Integer(ge=0, le=100_000) = Field(0, description="episode step of the first frame")
     greedy: bool = True

@@ -228,7 +228,7 @@ def test_bad_input_names_the_field_and_the_choices(api):
     assert "standard" in detail(api.post("/v1/trainings", json={"dataset": "walk", "pe": "rope"}))
     text = detail(api.post("/v1/trainings", json={"dataset": "nothere", "preset": "tiny"}))
     assert "unknown dataset 'nothere'" in text and '"dataset"' in text
-    assert "expected a int" in detail(api.post("/v1/trainings", json={"dataset": "walk", "overrides": {"n_layer": "x"}}))
+    assert "valid integer" in detail(api.post("/v1/trainings", json={"dataset": "walk", "overrides": {"n_layer": "x"}}))
     assert "unknown setting 'nope'" in detail(api.post("/v1/trainings", json={"dataset": "walk", "overrides": {"nope": 1}}))
     text = detail(api.post("/v1/evaluations", json={"model": "nobody"}))
     assert "unknown model 'nobody'" in text and "tiny-expert" in text
@@ -252,7 +252,7 @@ def test_bad_input_names_the_field_and_the_choices(api):
 
     r = api.post("/v1/evaluations", content=chunked(), headers={"content-type": "application/json"})
     assert r.status_code == 413 and "max_body_bytes" in r.text
-    assert "n_head must be >= 1" in detail(api.post("/v1/trainings", json={"dataset": "walk", "overrides": {"n_head": 0}}))
+    assert "greater than or equal to 1" in detail(api.post("/v1/trainings", json={"dataset": "walk", "overrides": {"n_head": 0}}))
     for bad in ("NaN", "Infinity", "1e39"):  # JSON extensions Python accepts; never a 5xx
         r = api.post("/v1/sessions", content=f'{{"model": "random", "target_rtg": {bad}}}', headers={"content-type": "application/json"})
         assert r.status_code == 422 and "target_rtg" in r.text, (bad, r.status_code, r.text)

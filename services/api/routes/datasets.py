@@ -5,13 +5,13 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Path
 
 from datasets.names import NAME_PATTERN
-from services.api.deps import CatalogDep, Read
+from services.api.deps import CatalogDep, Read, errors
 from services.errors import message
 
 router = APIRouter(tags=["datasets"])
 
 
-@router.get("/v1/datasets", dependencies=Read)
+@router.get("/v1/datasets", dependencies=Read, responses=errors(401))
 def list_datasets(catalog: CatalogDep) -> list[dict]:
     # lazy: keeps start-up fast
     from datasets import DatasetError
@@ -26,7 +26,7 @@ def list_datasets(catalog: CatalogDep) -> list[dict]:
     return out
 
 
-@router.get("/v1/datasets/{name}", dependencies=Read)
+@router.get("/v1/datasets/{name}", dependencies=Read, responses=errors(401, 404, 409, 422))
 def get_dataset(name: Annotated[str, Path(pattern=NAME_PATTERN)], catalog: CatalogDep) -> dict:
     from datasets import DatasetError
 

@@ -5,7 +5,7 @@ import dataclasses
 
 from fastapi import APIRouter
 
-from services.api.deps import CatalogDep, JobsDep, SettingsDep, StoreDep, Write, admit, error, job_routes, job_view
+from services.api.deps import CatalogDep, JobsDep, SettingsDep, StoreDep, Write, admit, error, errors, job_routes, job_view
 from services.api.schemas import EvaluationRequest
 from services.catalog import Catalog
 from services.errors import message
@@ -34,7 +34,7 @@ def evaluation_view(job: dict | None) -> dict:
 job_routes(router, "evaluation", "evaluations", evaluation_view)
 
 
-@router.post("/v1/evaluations", status_code=202, dependencies=Write)
+@router.post("/v1/evaluations", status_code=202, dependencies=Write, responses=errors(401, 403, 409, 413, 422, 429))
 def create_evaluation(req: EvaluationRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep, jobs: JobsDep) -> dict:
     params = evaluation_params(settings, catalog, req)
     admit(store, settings)

@@ -7,10 +7,11 @@ from typing import Annotated
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request
+from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from datasets.schema import ACTION_NVEC, OBS_SHAPE
-from services.api.deps import CatalogDep, JobId, Read, SessionsDep, SettingsDep, StoreDep, error
+from services.api.deps import CatalogDep, JobId, Read, SessionsDep, SettingsDep, StoreDep, error, errors
 from services.api.schemas import ActRequest, SessionRequest, StepRequest
 from services.errors import message
 from services.sessions import FRAME_BYTES, action_json, decode_frame
@@ -18,7 +19,7 @@ from services.sessions import FRAME_BYTES, action_json, decode_frame
 router = APIRouter(tags=["inference"])
 
 
-@router.post("/v1/sessions", status_code=201, dependencies=Read)
+@router.post("/v1/sessions", status_code=201, dependencies=Read, responses=errors(401, 409, 413, 422, 429))
 def open_session(req: SessionRequest, settings: SettingsDep, sessions: SessionsDep) -> dict:
     try:
         session = sessions.open(req.model, target_rtg=req.target_rtg, greedy=req.greedy, seed=req.seed)
@@ -28,7 +29,7 @@ def open_session(req: SessionRequest, settings: SettingsDep, sessions: SessionsD
             "frame": {"bytes": FRAME_BYTES, "dtype": "uint8", "shape": list(OBS_SHAPE)}}
 
 
-@router.get("/v1/sessions/{session_id}", dependencies=Read)
+@router.get("/v1/sessions/{session_id}", dependencies=Read, responses=errors(401, 404, 422))
 def get_session(session_id: JobId, store: StoreDep, sessions: SessionsDep) -> dict:
     row = store.session(session_id)
     if row is None:
@@ -41,7 +42,8 @@ step_body = {"requestBody": {"required": True, "content": {
     "application/json": {"schema": StepRequest.model_json_schema()}}}}
 
 
-@router.post("/v1/sessions/{session_id}/step", dependencies=Read, openapi_extra=step_body)
+@router.post("/v1/sessions/{session_id}/step", dependencies=Read, openapi_extra=step_body,
+             responses=errors(401, 404, 410, 413, 415, 422))
 async def session_step(session_id: JobId, request: Request, sessions: SessionsDep,
                        reward: Annotated[float, Query(description="reward of the previous action (raw frames only)",
                                                       allow_inf_nan=False, ge=-1e4, le=1e4)] = 0.0) -> dict:
@@ -53,20 +55,22 @@ async def session_step(session_id: JobId, request: Request, sessions: SessionsDe
     elif ctype == "application/json":
         try:
             step = StepRequest.model_validate_json(body)
-        except ValueError as exc:
-            raise HTTPException(422, f"body: expected {{'frame': base64, 'reward': float}} ({_first(exc)})") from None
+        except ValidationError as exc:  # the same detail as every other 422: a list of where and what
+            expected = "(expected {'frame': base64, 'reward': float})"
+            raise HTTPException(422, [{"loc": ["body", *e["loc"]], "msg": f"{e['msg']} {expected}", "type": e["type"]}
+                                      for e in exc.errors()]) from None
         frame, reward = decode_frame(_b64(step.frame, "frame")), step.reward
     else:
         raise HTTPException(415, "content-type must be application/octet-stream (raw frame) or application/json (base64 frame)")
     return await run_in_threadpool(sessions.step, session_id, frame, reward)
 
 
-@router.delete("/v1/sessions/{session_id}", dependencies=Read)
+@router.delete("/v1/sessions/{session_id}", dependencies=Read, responses=errors(401, 404, 410, 422))
 def close_session(session_id: JobId, sessions: SessionsDep) -> dict:
     return sessions.close(session_id)
 
 
-@router.post("/v1/act", dependencies=Read)
+@router.post("/v1/act", dependencies=Read, responses=errors(401, 409, 413, 422))
 def act(req: ActRequest, catalog: CatalogDep) -> dict:
     """Stateless, for debugging: a Decision Transformer's action from a whole context."""
     # lazy: keeps start-up fast
@@ -99,8 +103,4 @@ def _b64(text: str, field: str) -> bytes:
     try:
         return base64.b64decode(text, validate=True)
     except (binascii.Error, ValueError):
-        raise HTTPException(422, f"{field}: not valid base64") from None
-
-
-def _first(exc: BaseException) -> str:
-    return str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+        raise error(422, field, f"{field}: not valid base64") from None

@@ -5,7 +5,7 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Path
 
 from datasets.names import NAME_PATTERN
-from services.api.deps import CatalogDep, Read, StoreDep
+from services.api.deps import CatalogDep, Read, StoreDep, errors
 from services.api.routes.evaluations import evaluation_view
 from services.catalog import CatalogError
 from services.errors import message
@@ -13,12 +13,12 @@ from services.errors import message
 router = APIRouter(tags=["models"])
 
 
-@router.get("/v1/models", dependencies=Read)
+@router.get("/v1/models", dependencies=Read, responses=errors(401))
 def list_models(catalog: CatalogDep) -> list[dict]:
     return catalog.models()
 
 
-@router.get("/v1/models/{name}", dependencies=Read)
+@router.get("/v1/models/{name}", dependencies=Read, responses=errors(401, 404, 409, 422))
 def get_model(name: Annotated[str, Path(pattern=NAME_PATTERN)], catalog: CatalogDep) -> dict:
     try:
         return catalog.model(name)
@@ -28,7 +28,7 @@ def get_model(name: Annotated[str, Path(pattern=NAME_PATTERN)], catalog: Catalog
         raise HTTPException(409, f"model {name!r} cannot be read: {exc}") from None
 
 
-@router.get("/v1/models/{name}/evaluations", dependencies=Read)
+@router.get("/v1/models/{name}/evaluations", dependencies=Read, responses=errors(401, 422))
 def model_evaluations(name: Annotated[str, Path(pattern=NAME_PATTERN)], store: StoreDep) -> list[dict]:
     """Every evaluation of this model (requested or scheduled), newest first."""
     return [evaluation_view(j) for j in store.jobs("evaluation", limit=10_000) if j["params"]["request"]["model"] == name]

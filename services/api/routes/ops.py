@@ -5,6 +5,7 @@ from fastapi.responses import PlainTextResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from services.api.deps import SchedulerDep, StoreDep
+from services.api.schemas import Readiness
 
 router = APIRouter(tags=["ops"])
 
@@ -14,7 +15,7 @@ def healthz() -> dict:
     return {"status": "ok"}
 
 
-@router.get("/readyz")
+@router.get("/readyz", responses={503: {"model": Readiness, "description": "not ready: `checks` says what is not"}})
 def readyz(request: Request, response: Response, store: StoreDep, scheduler: SchedulerDep) -> dict:
     # lazy: keeps start-up fast
     import ray

@@ -2,8 +2,8 @@
 
 from fastapi import APIRouter
 
-from services.api.deps import (CatalogDep, JobsDep, SettingsDep, StoreDep, Write, active_names, error, job_routes, job_view,
-                               submit_named)
+from services.api.deps import (CatalogDep, JobsDep, SettingsDep, StoreDep, Write, active_names, error, errors, job_routes,
+                               job_view, submit_named)
 from services.api.schemas import RolloutRequest
 
 router = APIRouter(tags=["rollouts"])
@@ -17,7 +17,7 @@ def rollout_view(job: dict | None) -> dict:
     return view
 
 
-@router.post("/v1/rollouts", status_code=202, dependencies=Write)
+@router.post("/v1/rollouts", status_code=202, dependencies=Write, responses=errors(401, 403, 409, 413, 422, 429))
 def create_rollout(req: RolloutRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep, jobs: JobsDep) -> dict:
     if req.steps > settings.max_rollout_steps:
         raise error(422, "steps", f"at most {settings.max_rollout_steps} steps (settings: max_rollout_steps)")

@@ -3,7 +3,7 @@ of the newest model of a variant), each shown with its runs."""
 
 from fastapi import APIRouter, HTTPException, Response
 
-from services.api.deps import CatalogDep, JobId, Read, SchedulerDep, SettingsDep, StoreDep, Write, error
+from services.api.deps import CatalogDep, JobId, Read, SchedulerDep, SettingsDep, StoreDep, Write, error, errors
 from services.api.schemas import ScheduleRequest
 from services.errors import message
 from services.schedules import Scheduler, parse_cron
@@ -25,7 +25,7 @@ def schedule_view(store: Store, scheduler: Scheduler, schedule: dict | None) -> 
             "runs": runs}
 
 
-@router.post("/v1/schedules", status_code=201, dependencies=Write)
+@router.post("/v1/schedules", status_code=201, dependencies=Write, responses=errors(401, 403, 409, 413, 422))
 def create_schedule(req: ScheduleRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep,
                     scheduler: SchedulerDep) -> dict:
     if req.cron is not None:
@@ -45,17 +45,17 @@ def create_schedule(req: ScheduleRequest, settings: SettingsDep, catalog: Catalo
     return schedule_view(store, scheduler, scheduler.add(req.model_dump()))
 
 
-@router.get("/v1/schedules", dependencies=Read)
+@router.get("/v1/schedules", dependencies=Read, responses=errors(401))
 def list_schedules(store: StoreDep, scheduler: SchedulerDep) -> list[dict]:
     return [schedule_view(store, scheduler, s) for s in store.schedules()]
 
 
-@router.get("/v1/schedules/{schedule_id}", dependencies=Read)
+@router.get("/v1/schedules/{schedule_id}", dependencies=Read, responses=errors(401, 404, 422))
 def get_schedule(schedule_id: JobId, store: StoreDep, scheduler: SchedulerDep) -> dict:
     return schedule_view(store, scheduler, store.schedule(schedule_id))
 
 
-@router.delete("/v1/schedules/{schedule_id}", status_code=204, dependencies=Write)
+@router.delete("/v1/schedules/{schedule_id}", status_code=204, dependencies=Write, responses=errors(401, 403, 404, 422))
 def delete_schedule(schedule_id: JobId, scheduler: SchedulerDep) -> Response:
     if not scheduler.remove(schedule_id):
         raise HTTPException(404, "no schedule with that id")

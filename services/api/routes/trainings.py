@@ -5,9 +5,9 @@ import secrets
 
 from fastapi import APIRouter
 
-from services.api.deps import (CatalogDep, JobsDep, SettingsDep, StoreDep, Write, active_names, error, job_routes, job_view,
-                               submit_named)
-from services.api.schemas import TrainingRequest
+from services.api.deps import (CatalogDep, JobsDep, SettingsDep, StoreDep, Write, active_names, error, errors, job_routes,
+                               job_view, submit_named)
+from services.api.schemas import MAX_BATCH_STEPS, TrainingRequest
 from services.errors import message
 
 router = APIRouter(tags=["trainings"])
@@ -19,21 +19,22 @@ def training_view(job: dict | None) -> dict:
     return view
 
 
-@router.post("/v1/trainings", status_code=202, dependencies=Write)
+@router.post("/v1/trainings", status_code=202, dependencies=Write, responses=errors(401, 403, 409, 413, 422, 429))
 def create_training(req: TrainingRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep, jobs: JobsDep) -> dict:
     # lazy: keeps start-up fast
     from training.config import preset_config
-    from training.train import config_to_json
 
     try:
         data = catalog.dataset_path(req.dataset)
     except KeyError as exc:
         raise error(422, "dataset", message(exc)) from None
-    try:
-        _check_override_types(req.overrides, config_to_json(preset_config(req.preset, variant=req.variant, pe=req.pe)))
-        preset_config(req.preset, variant=req.variant, pe=req.pe, seed=req.seed, **req.overrides)
+    try:  # TrainingOverrides typed and bounded each override; here: how they combine with the preset
+        config = preset_config(req.preset, variant=req.variant, pe=req.pe, seed=req.seed, **req.overrides.model_dump())
     except (ValueError, TypeError, ArithmeticError) as exc:
         raise error(422, "overrides", str(exc)) from None
+    if config.batch_size * config.model.context_len > MAX_BATCH_STEPS:
+        raise error(422, "overrides", f"batch_size x context_len is {config.batch_size} x {config.model.context_len} steps per batch; "
+                                      f"at most {MAX_BATCH_STEPS}")
     name = req.name or f"{req.variant}-{req.pe}-{secrets.token_hex(3)}"
     params = {"request": {**req.model_dump(), "name": name}, **req.model_dump(), "name": name, "data": str(data),
               "out": str(catalog.models_dir / name)}
@@ -45,19 +46,3 @@ def create_training(req: TrainingRequest, settings: SettingsDep, catalog: Catalo
 
 job_routes(router, "training", "trainings", training_view)
 
-
-def _check_override_types(overrides: dict, defaults: dict) -> None:
-    """An override must have its field's type (an int may stand for a float)."""
-    flat = {**{k: v for k, v in defaults.items() if k != "model"}, **defaults.get("model", {})}
-    for key, value in overrides.items():
-        if key in ("variant", "pe", "seed"):
-            raise ValueError(f"{key!r} is a request field, not an override")
-        default = flat.get(key)
-        if default is None:
-            continue
-        ok = (isinstance(value, bool) == isinstance(default, bool)) and (
-            isinstance(value, type(default)) or (isinstance(default, float) and isinstance(value, int)))
-        if isinstance(default, (list, tuple)):
-            ok = False
-        if not ok:
-            raise ValueError(f"override {key}={value!r}: expected a {type(default).__name__} (default {default!r})")
