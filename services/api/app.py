@@ -292,5 +292,8 @@ def create_app(settings: Settings) -> FastAPI:
     app.include_router(routes.evaluations.router)
     app.include_router(routes.schedules.router)
     app.include_router(routes.inference.router)
+    app.include_router(routes.analyses.router)
+    app.include_router(routes.media.router)
+    app.include_router(routes.ui.router)
     _openapi_with_settings(app, settings)
     return app

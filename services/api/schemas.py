@@ -166,6 +166,15 @@ class EvaluationRequest(Strict):
     target_rtg: Target = "auto"
     seed: Seed = 0
     greedy: bool = False
+    record: Integer(ge=0, le=10) = Field(0, description="keep the first K episodes as MP4 replays (at most the episodes)")
+
+
+class AnalysisRequest(Strict):
+    model: Name = Field(description="a trained Decision Transformer")
+    episodes: Integer(ge=1, le=20) = 1
+    seed: Seed = 0
+    target_rtg: Target = "auto"
+    heatmap_steps: Integer(ge=1, le=60) = Field(4, description="steps of the last context in the heatmaps (at most the model's context)")
 
 
 def _exactly_one(a: str, a_type: str, b: str, b_type: str) -> dict:

@@ -2,6 +2,7 @@
 and cancel evaluations; ``evaluation_params`` also builds the jobs the scheduler fires."""
 
 import dataclasses
+import secrets
 
 from fastapi import APIRouter
 
@@ -21,8 +22,11 @@ def evaluation_params(settings: Settings, catalog: Catalog, req: EvaluationReque
         source, facts = catalog.source(req.model, seed=req.seed, greedy=req.greedy, target_rtg=req.target_rtg)
     except KeyError as exc:
         raise error(422, "model", message(exc)) from None
+    if req.record > req.episodes:
+        raise error(422, "record", f"record {req.record} is more than the {req.episodes} episodes")
     return {"request": req.model_dump(), "source": dataclasses.asdict(source), "facts": facts, "episodes": req.episodes,
-            "seed": req.seed, "workers": settings.eval_workers, "envs": min(8, req.episodes)}
+            "seed": req.seed, "workers": settings.eval_workers, "envs": min(8, req.episodes), "record": req.record,
+            "recordings_dir": str(settings.home / "recordings" / secrets.token_hex(8))}
 
 
 def evaluation_view(job: dict | None) -> dict:
