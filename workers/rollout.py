@@ -241,6 +241,8 @@ def _run_on_ray(config, spec, dataset, progress, commit, on_progress, stop) -> N
                 st.committed += info.steps
                 progress.adopted_shards += 1
                 log.warning("committed %s, closed by dead worker %d before it could report it", path.name, st.index)
+        if st.committed > st.written:  # adopted steps it had not reported as written yet
+            progress.steps_written += st.committed - st.written
         lost = max(st.written - st.committed, 0)
         log.warning("rollout worker %d died (%s); %d uncommitted steps lost", st.index, type(exc).__name__, lost)
         progress.steps_written -= lost

@@ -137,6 +137,7 @@ def test_a_shard_closed_by_a_dying_worker_before_it_reported_it_is_committed(tmp
     report = verify_dataset(out)
     assert report.ok, report.problems
     assert result.steps >= 1200 and report.steps == result.steps
+    assert result.steps_written == result.steps  # adopted steps count as written once, lost ones not at all
 
 
 def test_cancel_commits_whole_episodes_only(tmp_path):
