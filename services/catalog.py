@@ -66,6 +66,20 @@ class Catalog:
         summary["skipped_shards"] = [self.relative(s) for s in summary["skipped_shards"]]
         return summary
 
+    def datasets(self) -> list[dict]:
+        """Every dataset with its episodes, steps and return statistics; one that cannot be read is
+        listed with its ``error`` (naming files relative to the home), and the others stand."""
+        from datasets import DatasetError
+
+        out = []
+        for name in self.dataset_names():
+            try:
+                s = self.dataset_summary(name)
+                out.append({"name": name, "episodes": s["episodes"], "steps": s["steps"], "return": s["return"]})
+            except DatasetError as exc:
+                out.append({"name": name, "error": str(exc)})
+        return out
+
     def relative(self, text: str) -> str:
         """``text`` with the server's paths written relative to its home."""
         return relative_to_home(text, self.home)

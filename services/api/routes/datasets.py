@@ -13,17 +13,7 @@ router = APIRouter(tags=["datasets"])
 
 @router.get("/v1/datasets", dependencies=Read, responses=errors(401))
 def list_datasets(catalog: CatalogDep) -> list[dict]:
-    # lazy: keeps start-up fast
-    from datasets import DatasetError
-
-    out = []
-    for name in catalog.dataset_names():
-        try:
-            s = catalog.dataset_summary(name)
-            out.append({"name": name, "episodes": s["episodes"], "steps": s["steps"], "return": s["return"]})
-        except DatasetError as exc:
-            out.append({"name": name, "error": str(exc)})  # catalog errors name files relative to the home
-    return out
+    return catalog.datasets()
 
 
 @router.get("/v1/datasets/{name}", dependencies=Read, responses=errors(401, 404, 409, 422))

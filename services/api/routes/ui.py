@@ -87,17 +87,7 @@ def evaluation_fragment(job_id: JobId, scope: Scope, store: StoreDep) -> HTMLRes
 
 @router.get("/ui/fragments/datasets")
 def datasets_fragment(scope: Scope, catalog: CatalogDep) -> HTMLResponse:
-    # lazy: keeps start-up fast
-    from datasets import DatasetError
-
-    rows = []
-    for name in catalog.dataset_names():
-        try:
-            s = catalog.dataset_summary(name)
-            rows.append({"name": name, "episodes": s["episodes"], "steps": s["steps"], "return": s["return"]})
-        except DatasetError as exc:
-            rows.append({"name": name, "error": str(exc)})
-    return _page("datasets.html", datasets=rows)
+    return _page("datasets.html", datasets=catalog.datasets())
 
 
 @router.get("/ui/fragments/datasets/{name}")
