@@ -75,8 +75,6 @@ def analyze_episode(model, frames: np.ndarray, actions: np.ndarray, rewards: np.
 
     cfg = model.cfg
     K, tps, n_types = cfg.context_len, cfg.tokens_per_step, len(token_types(cfg))
-    if heatmap_steps > K:
-        raise ValueError(f"heatmap-steps {heatmap_steps} is longer than the model's context of {K} steps")
     with torch.inference_mode():
         states = model.encode_states(torch.from_numpy(frames)[None])  # (1, n, C), each frame once
     rtg = target - np.concatenate([[0.0], np.cumsum(rewards)[:-1]])  # before each step
@@ -114,6 +112,7 @@ def _rounded(x, digits: int = 4):
 
 def run(config: AttentionConfig) -> dict:
     """Play ``episodes`` seeded episodes, analyse each, write the files; returns the summary."""
+    from training.attention import token_types
     from training.train import load_model
     from workers.episodes import episode_seed
     from workers.evaluation import EVAL_SEED_STREAM
@@ -147,17 +146,11 @@ def run(config: AttentionConfig) -> dict:
         vcs.append(result["value_contributions"].mean(axis=0))
         rolls.append(result["rollout"].mean(axis=0))
     summary = {"model": config.model, "variant": cfg.model.variant, "pe": cfg.model.pe, "target_rtg": config.target_rtg,
-               "seed": config.seed, "greedy": config.greedy, "types": analyze_types(cfg), "episodes": episodes,
+               "seed": config.seed, "greedy": config.greedy, "types": token_types(cfg.model), "episodes": episodes,
                "value_contributions": {"layout": "[layer][type], mean over steps and episodes", "values": _rounded(np.mean(vcs, axis=0))},
                "rollout": {"layout": "[type], mean over steps and episodes", "values": _rounded(np.mean(rolls, axis=0))}}
     (out / SUMMARY).write_text(json.dumps(summary, indent=2))
     return summary
-
-
-def analyze_types(cfg) -> list[str]:
-    from training.attention import token_types
-
-    return token_types(cfg.model)
 
 
 def _plt():

@@ -39,7 +39,9 @@ from datasets.manifest import Manifest
 from datasets.writer import sha256_of
 from workers.policy_registry import PolicyRegistry
 from workers.rollout import RolloutConfig, run
-from workers.rollout_worker import SLOTS_PER_STREAM, STREAMS_PER_INCARNATION
+from workers.rollout_worker import STREAMS_PER_INCARNATION
+
+from shard_files import committed, stream_of, worker_of  # tests/workers: the shards a test reads back
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "services"))
 from harness import WRITE, Server, wait_for  # noqa: E402
@@ -224,19 +226,6 @@ def cluster(tmp_path_factory):
         assert not left, f"Ray processes of this cluster still alive after teardown: {left}"
 
 
-def _committed(directory) -> dict[str, str]:
-    """{shard file: sha256 of its bytes now} of the shards the manifest on disk lists."""
-    return {e.file: sha256_of(directory / e.file) for e in Manifest.load(directory).shards}
-
-
-def _stream_of(file: str) -> int:
-    return int(file.removeprefix("shard-").removesuffix(".h5")) // SLOTS_PER_STREAM
-
-
-def _worker_of(file: str) -> int:
-    return _stream_of(file) % STREAMS_PER_INCARNATION
-
-
 def test_rollout_actors_are_spread_over_both_nodes(cluster, tmp_path, policy_registry):
     # each actor asks min(1, cluster CPUs / workers) = 1 CPU and each node has 1: one actor per node.
     # The exported policy's weights reach node B as a Ray object (the coordinator ray.put()s them), not as a file.
@@ -250,7 +239,7 @@ def test_rollout_actors_are_spread_over_both_nodes(cluster, tmp_path, policy_reg
     assert report.ok, report.problems
     assert report.steps == result.steps
     with TrajectoryDataset.open(out) as ds:
-        assert {_worker_of(e.file) for e in ds.manifest.shards} == {0, 1}  # both nodes' shards committed
+        assert {worker_of(e.file) for e in ds.manifest.shards} == {0, 1}  # both nodes' shards committed
         assert set(ds.episode_policy_ids) == {"tiny-expert"}
 
 
@@ -304,11 +293,11 @@ def test_a_dead_node_s_worker_is_replaced_on_the_survivor_losing_nothing_committ
         if at_kill or set(progress.worker_nodes.values()) != {cluster.head_id, cluster.node_b_id}:
             return
         shards = Manifest.load(out).shards
-        if {_worker_of(e.file) for e in shards} == {0, 1}:
+        if {worker_of(e.file) for e in shards} == {0, 1}:
             raylet.send_signal(signal.SIGKILL)
             before_kill.update({e.file: sha256_of(out / e.file) for e in shards})
             victim = next(w for w, node in progress.worker_nodes.items() if node == cluster.node_b_id)
-            at_kill.update(victim=victim, time=time.time(), victim_steps=sum(e.steps for e in shards if _worker_of(e.file) == victim))
+            at_kill.update(victim=victim, time=time.time(), victim_steps=sum(e.steps for e in shards if worker_of(e.file) == victim))
 
     started = time.time()
     result = run(RolloutConfig(out=out, steps=3000, workers=2, envs_per_worker=2, seed=1, shard_steps=100,
@@ -321,7 +310,7 @@ def test_a_dead_node_s_worker_is_replaced_on_the_survivor_losing_nothing_committ
     report = verify_dataset(out)
     assert report.ok, report.problems
     assert report.steps == result.steps
-    after = _committed(out)
+    after = committed(out)
     for file, digest in before_kill.items():  # every shard committed before the kill, byte for byte
         assert after.get(file) == digest, file
     # the job's report counts the lost steps (whole episodes of the dead worker's open shard), and
@@ -330,7 +319,7 @@ def test_a_dead_node_s_worker_is_replaced_on_the_survivor_losing_nothing_committ
     with TrajectoryDataset.open(out) as ds:
         assert ds.num_steps == result.steps and len(set(ds.episode_ids.tolist())) == ds.num_episodes
         assert len(set(ds.episode_seeds.tolist())) == ds.num_episodes  # the replacement plays new episodes
-        assert any(_stream_of(e.file) >= STREAMS_PER_INCARNATION and _worker_of(e.file) == victim
+        assert any(stream_of(e.file) >= STREAMS_PER_INCARNATION and worker_of(e.file) == victim
                    for e in ds.manifest.shards)  # the replacement's shards
     print(f"node B killed {at_kill['time'] - started:.1f} s in, rollout done {time.time() - at_kill['time']:.1f} s later, "
           f"(worker {victim} had {at_kill['victim_steps']} of {result.target_steps // 2} steps committed), "

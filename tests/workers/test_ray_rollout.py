@@ -13,11 +13,12 @@ import ray
 
 from datasets import TrajectoryDataset, verify_dataset
 from datasets.manifest import Manifest
-from datasets.writer import sha256_of
 from workers.appo_policy import ActionMixing
 from workers.policy_registry import PolicyRegistry
 from workers.rollout import RolloutConfig, run
-from workers.rollout_worker import SLOTS_PER_STREAM, STREAMS_PER_INCARNATION
+from workers.rollout_worker import STREAMS_PER_INCARNATION
+
+from shard_files import committed, stream_of, worker_of  # tests/workers: the shards a test reads back
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -55,19 +56,6 @@ def test_same_seed_and_greedy_policy_give_the_same_episodes(tmp_path, policy_reg
     assert verify_dataset(tmp_path / "a").ok
 
 
-def _committed(directory) -> dict[str, str]:
-    """{shard file: sha256 of its bytes now} of the shards the manifest on disk lists."""
-    return {e.file: sha256_of(directory / e.file) for e in Manifest.load(directory).shards}
-
-
-def _stream_of(file: str) -> int:
-    return int(file.removeprefix("shard-").removesuffix(".h5")) // SLOTS_PER_STREAM
-
-
-def _worker_of(file: str) -> int:
-    return _stream_of(file) % STREAMS_PER_INCARNATION
-
-
 def test_a_killed_actor_loses_only_uncommitted_episodes(tmp_path):
     out = tmp_path / "d"
     before_kill = {}
@@ -77,9 +65,9 @@ def test_a_killed_actor_loses_only_uncommitted_episodes(tmp_path):
         # only once both workers have committed shards, so the test can check the other's survive
         if killed or 1 not in progress.worker_pids:
             return
-        committed = _committed(out)
-        if {_worker_of(f) for f in committed} == {0, 1}:
-            before_kill.update(committed)
+        now = committed(out)
+        if {worker_of(f) for f in now} == {0, 1}:
+            before_kill.update(now)
             os.kill(progress.worker_pids[1], signal.SIGKILL)
             killed.append(progress.worker_pids[1])
 
@@ -89,8 +77,8 @@ def test_a_killed_actor_loses_only_uncommitted_episodes(tmp_path):
     assert result.steps >= 1000
     report = verify_dataset(out)
     assert report.ok, report.problems
-    after = _committed(out)
-    assert {_worker_of(f) for f in before_kill} == {0, 1}
+    after = committed(out)
+    assert {worker_of(f) for f in before_kill} == {0, 1}
     for file, digest in before_kill.items():  # every shard committed before the kill, byte for byte
         assert after.get(file) == digest, file
     assert result.to_json()["lost_steps"] == result.lost_steps >= 0
@@ -98,8 +86,8 @@ def test_a_killed_actor_loses_only_uncommitted_episodes(tmp_path):
         assert ds.num_steps == result.steps and len(set(ds.episode_ids.tolist())) == ds.num_episodes
         # the replacement worker plays new episodes (a new seed stream), never repeats old ones
         assert len(set(ds.episode_seeds.tolist())) == ds.num_episodes
-        assert {_worker_of(f) for f in after} == {0, 1}
-        assert any(_stream_of(f) >= STREAMS_PER_INCARNATION for f in after)  # the replacement's shards
+        assert {worker_of(f) for f in after} == {0, 1}
+        assert any(stream_of(f) >= STREAMS_PER_INCARNATION for f in after)  # the replacement's shards
 
 
 def test_a_shard_closed_by_a_dying_worker_before_it_reported_it_is_committed(tmp_path):
@@ -116,7 +104,7 @@ def test_a_shard_closed_by_a_dying_worker_before_it_reported_it_is_committed(tmp
             manifest = out / "manifest.json"
             if pid is not None and pid not in kills and manifest.is_file():
                 listed = {e.file for e in Manifest.load(out).shards}
-                closed = [p.name for p in out.glob("shard-*.h5") if _worker_of(p.name) == 1 and p.name not in listed]
+                closed = [p.name for p in out.glob("shard-*.h5") if worker_of(p.name) == 1 and p.name not in listed]
                 if closed:
                     os.kill(pid, signal.SIGKILL)
                     kills.append(pid)

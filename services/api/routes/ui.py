@@ -9,7 +9,6 @@ for a write token, and the API checks the scope again when they are used.
 """
 
 import datetime
-import json
 from pathlib import Path as FilePath
 from typing import Annotated
 
@@ -156,4 +155,4 @@ def analysis_fragment(job_id: JobId, scope: Scope, store: StoreDep) -> HTMLRespo
         raise HTTPException(404, "no analysis job with that id")
     files = (job["result"] or {}).get("files", [])
     figures = [f for f in files if f.endswith(".png")]
-    return _page("analysis.html", a={**job, "request": job["params"]["request"]}, figures=figures, data=json.dumps(files))
+    return _page("analysis.html", a={**job, "request": job["params"]["request"]}, figures=figures)
