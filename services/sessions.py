@@ -10,7 +10,8 @@ Concurrent steps of one Decision Transformer's sessions go through one forward p
 (``services.batching.MicroBatcher``, at most ``batch_wait_s`` of waiting, none for a lone client;
 ``training.dt_player.act_together``), and so do concurrent ``/v1/act`` contexts of one model
 (:meth:`Sessions.act`); each session still draws with its own generator, so batching changes no
-action. ``bf16`` (where the CPU runs it natively) runs them under bf16 autocast.
+action. ``bf16`` (where the CPU runs it natively) runs them in the model's bf16 serving copy
+(``training.dt_player.serving_model``: what bf16 autocast computes, without its per-op cost).
 
 A session belongs to the token that opened it (``owner``, an id of the token, never the token):
 for any other owner it does not exist (NotFound, 404), so no other client can read, step or end

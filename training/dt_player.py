@@ -18,13 +18,13 @@ The server steps many one-environment players of one model together (:func:`act_
 concurrent sessions in one CNN pass and one transformer pass per context length) and answers
 several stateless contexts at once (:func:`act_on_contexts`); each player or request still
 chooses with its own generator, so an action does not depend on what it was batched with.
-``bf16=True`` runs them under bf16 autocast with the weights cast once (:func:`serving_model`);
+``bf16=True`` runs them in a bf16 copy of the model that computes what bf16 autocast would, without
+its per-op cost (:func:`serving_model`);
 evaluation keeps :meth:`DecisionTransformerPolicy.act` in fp32, so recorded results stand.
 """
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import dataclasses
 import threading
@@ -35,6 +35,7 @@ from typing import Sequence
 
 import numpy as np
 import torch
+from torch.nn import functional as F
 
 from datasets.schema import ACTION_NVEC
 from training.models import DecisionTransformer
@@ -122,9 +123,8 @@ def act_on_contexts(model: DecisionTransformer, contexts: Sequence[Context], *, 
                                       np.zeros((1, len(ACTION_NVEC)), np.int64)]) for j in rows])  # (b, n, 4)
         frames = np.stack([np.ascontiguousarray(contexts[j].frames) for j in rows])  # (b, n, 3, 72, 128)
         t = torch.tensor([[int(contexts[j].timestep)] for j in rows])  # (b, 1)
-        with _autocast(bf16):
-            logits = net(torch.tensor(rtg, dtype=torch.float32)[..., None], torch.from_numpy(frames), torch.from_numpy(a), t,
-                         inference=True, last_step_only=True)[:, -1]  # (b, sum of head sizes)
+        logits = net(torch.tensor(rtg, dtype=torch.float32)[..., None], torch.from_numpy(frames), torch.from_numpy(a), t,
+                     inference=True, last_step_only=True)[:, -1]  # (b, sum of head sizes)
         for row, j in enumerate(rows):  # each context chooses alone: its draw does not depend on the batch
             chosen, probs = choose_actions(model.heads, logits[row:row + 1], contexts[j].greedy, generator)
             out[j] = (chosen[0].tolist(), [p[0].tolist() for p in probs])
@@ -136,23 +136,60 @@ _SERVING_LOCK = threading.Lock()  # the server runs batches of one model side by
 
 
 def serving_model(model: DecisionTransformer, bf16: bool) -> DecisionTransformer:
-    """The model as the server runs it: itself in fp32; for bf16, a copy (made once per model) whose
-    Linear and Conv weights are bf16, so autocast casts no weight per step (that alone cost ~1 ms of a
-    5 ms cpu-preset step). LayerNorms, embeddings and softmax stay in fp32 (autocast's own rules)."""
+    """The model as the server runs it: itself in fp32; for bf16, a copy (made once per model) that
+    computes what the model computes under bf16 autocast, without autocast: its Linear and Conv
+    weights are bf16 (cast once: casting them per step cost ~1 ms of a 5 ms cpu-preset step), each
+    Linear casts its input to bf16 as autocast would (:class:`_Bf16Linear`, weights prepacked for
+    oneDNN where this torch has that), LayerNorms and embeddings stay fp32, and conv1 has the
+    frames' 1/255 folded in once. Same logits as the autocast pass, bit for bit (tested), ~15% less
+    time per cpu-preset step (no autocast dispatch, no per-call weight reorder)."""
     if not bf16:
         return model
     with _SERVING_LOCK:
         if model not in _SERVING:
             twin = copy.deepcopy(model).eval()
             for module in twin.modules():
-                if isinstance(module, (torch.nn.Linear, torch.nn.Conv2d)):
+                if isinstance(module, torch.nn.Conv2d):
                     module.to(torch.bfloat16)
+                for name, child in module.named_children():
+                    if isinstance(child, torch.nn.Linear):
+                        setattr(module, name, _Bf16Linear(child))
+            twin.freeze_first_conv()
             _SERVING[model] = twin
         return _SERVING[model]
 
 
-def _autocast(bf16: bool):
-    return torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+class _Bf16Linear(torch.nn.Module):
+    """A Linear of a serving copy: input cast to bf16, bf16 weights, bf16 out (autocast's rule for a
+    Linear). Where torch has oneDNN's packed-weight linear, the weight is reordered for it once
+    (the plain call reorders it at every call); kept only if it gives exactly F.linear's answer on
+    a probe, so the choice never changes a logit."""
+
+    def __init__(self, linear: torch.nn.Linear):
+        super().__init__()
+        self.weight = torch.nn.Parameter(linear.weight.detach().to(torch.bfloat16), requires_grad=False)
+        self.bias = None if linear.bias is None else torch.nn.Parameter(linear.bias.detach().to(torch.bfloat16), requires_grad=False)
+        self.packed = _packed_weight(self.weight, self.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.to(torch.bfloat16)
+        if self.packed is not None:
+            return torch.ops.mkldnn._linear_pointwise(x, self.packed, self.bias, "none", [], "")
+        return F.linear(x, self.weight, self.bias)
+
+
+def _packed_weight(weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor | None:
+    mkldnn = torch.ops.mkldnn
+    if not (torch.backends.mkldnn.is_available() and hasattr(mkldnn, "_reorder_linear_weight") and hasattr(mkldnn, "_linear_pointwise")):
+        return None
+    try:
+        with torch.inference_mode():
+            packed = mkldnn._reorder_linear_weight(weight, None)
+            probe = torch.randn(3, 7, weight.shape[1], generator=torch.Generator().manual_seed(0)).to(torch.bfloat16)
+            same = torch.equal(mkldnn._linear_pointwise(probe, packed, bias, "none", [], ""), F.linear(probe, weight, bias))
+    except RuntimeError:  # a build without the kernel for this dtype or CPU
+        return None
+    return packed if same else None
 
 
 def _rows_by_length(lengths: Sequence[int]) -> dict[int, list[int]]:
@@ -234,18 +271,16 @@ def act_together(players: Sequence[DecisionTransformerPolicy], obs: np.ndarray, 
     model = players[0].model
     assert all(p.model is model and len(p._states) == 1 for p in players), "players of one model, one environment each"
     net = serving_model(model, bf16)
-    with _autocast(bf16):
-        # (b, C), in the dtype the forward pass over whole frames makes (bf16 under autocast), so a session
-        # step and a /v1/act on the same context compute alike
-        embedded = net.encode_states(torch.from_numpy(np.ascontiguousarray(obs))[:, None])[:, 0]
+    # (b, C), in the dtype the forward pass over whole frames makes (bf16 in the serving copy), so a session
+    # step and a /v1/act on the same context compute alike
+    embedded = net.encode_states(torch.from_numpy(np.ascontiguousarray(obs))[:, None])[:, 0]
     for p, e in zip(players, embedded):
         p._push(0, e)
     out = np.zeros((len(players), 4), np.int64)
     for rows in _rows_by_length([len(p._states[0]) for p in players]).values():
         group = [players[j] for j in rows]
         rtg, states, a, t = _stacked_contexts([(p, 0) for p in group])
-        with _autocast(bf16):
-            logits = net(rtg, None, a, t, inference=True, states=states, last_step_only=True)[:, -1].float()  # (b, sum of head sizes)
+        logits = net(rtg, None, a, t, inference=True, states=states, last_step_only=True)[:, -1].float()  # (b, sum of head sizes)
         for row, (j, p) in enumerate(zip(rows, group)):
             chosen, _ = choose_actions(model.heads, logits[row:row + 1], p.greedy, p.generator)  # (1, 4)
             out[j] = chosen[0].numpy()

@@ -107,6 +107,39 @@ def test_the_last_step_alone_gives_the_full_passs_last_logits(variant, pe, padde
         model(rtg, obs, actions, t, last_step_only=True)
 
 
+@pytest.mark.parametrize("variant,pe", [("baseline", "standard"), ("msat", "none"), ("mat", "action-fourier"), ("grouped", "standard")])
+def test_the_serving_copy_computes_what_bf16_autocast_computes_bit_for_bit(variant, pe):
+    """The server's bf16 copy (training.dt_player.serving_model: bf16 weights, inputs cast per Linear,
+    conv1's 1/255 folded in once, oneDNN-packed weights where torch has them) runs without autocast;
+    its state embeddings and logits must equal the model's under bf16 autocast with its weights cast
+    to bf16 exactly, at every context length and batch size, and differ from the fp32 pass only by
+    bf16 rounding (a broken copy -- a weight left out, the 1/255 applied twice -- misses both)."""
+    import copy
+
+    from training.dt_player import serving_model
+
+    model = _model(variant, pe)
+    cast = copy.deepcopy(model)
+    for module in cast.modules():
+        if isinstance(module, (torch.nn.Linear, torch.nn.Conv2d)):
+            module.to(torch.bfloat16)
+    twin = serving_model(model, True)
+    assert serving_model(model, True) is twin and serving_model(model, False) is model
+    for B, K in [(1, 6), (3, 2), (5, 1)]:
+        rtg, obs, actions, t = _batch(B, K, seed=B)
+        with torch.inference_mode():
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                want_states = cast.encode_states(obs)
+                want = cast(rtg, None, actions, t, inference=True, states=want_states, last_step_only=True)
+            states = twin.encode_states(obs)
+            got = twin(rtg, None, actions, t, inference=True, states=states, last_step_only=True)
+            fp32 = model(rtg, obs, actions, t, inference=True, last_step_only=True)
+        assert states.dtype == got.dtype == torch.bfloat16
+        assert torch.equal(states, want_states) and torch.equal(got, want)
+        torch.testing.assert_close(got.float(), fp32, rtol=0.05, atol=0.05)
+    assert model.frozen_first_conv is None  # the model itself is untouched: it may still train
+
+
 def test_weight_decay_only_on_matrices():
     model = _model("msat", "standard")
     decay, no_decay = model.param_groups(0.1)

@@ -194,6 +194,7 @@ class DecisionTransformer(nn.Module):
         self.head = nn.Linear(C, sum(self.heads.sizes), bias=False)
         self.apply(self._init_weights)
         self.state_encoder.to(memory_format=torch.channels_last)
+        self.frozen_first_conv: torch.Tensor | None = None  # see freeze_first_conv
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:
@@ -260,12 +261,20 @@ class DecisionTransformer(nn.Module):
         """(B, K, 3, 72, 128) uint8 frames -> (B, K, d_model) state tokens (before position encoding)."""
         B, K = obs.shape[:2]
         device = obs.device.type
-        dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else torch.float32
+        conv1 = self.state_encoder[0]
+        # the autocast dtype, else the weights' (fp32; bf16 in a serving copy, training.dt_player.serving_model)
+        dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else conv1.weight.dtype
         # (BK, 3, 72, 128); frames sampled from memory are channels-last already, so this is one plain conversion
         x = obs.reshape(B * K, *OBS_SHAPE).to(dtype).contiguous(memory_format=torch.channels_last)
-        conv1 = self.state_encoder[0]
-        x = F.conv2d(x, conv1.weight * (1.0 / 255.0), conv1.bias, stride=conv1.stride)  # = conv1(obs / 255)
+        weight = self.frozen_first_conv if self.frozen_first_conv is not None else conv1.weight * (1.0 / 255.0)
+        x = F.conv2d(x, weight, conv1.bias, stride=conv1.stride)  # = conv1(obs / 255)
         return self.state_encoder[1:](x).view(B, K, self.cfg.d_model)
+
+    def freeze_first_conv(self) -> None:
+        """Fold the frames' 1/255 into conv1's weight once, for a copy whose weights no longer change
+        (serving): the same tensor ``encode_states`` would compute at every call (~0.14 ms of a
+        one-frame encoding). A model that trains must not be frozen."""
+        self.frozen_first_conv = (self.state_encoder[0].weight * (1.0 / 255.0)).detach()
 
     def loss(self, logits: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Sum of the heads' cross-entropies (the action's negative log-likelihood, whatever the grouping),
