@@ -37,10 +37,11 @@ demo: install
 	$(BIN)/corridor eval --model $(EXPERT) --episodes 10 --workers 2 --summary
 	$(BIN)/corridor eval --model random --episodes 10 --workers 2 --summary
 	# 4. the service: register the model, start the server, play one episode through its session API
+	#    (the DT over the session's WebSocket stream, the expert with an HTTP request per step)
 	$(BIN)/corridor models import $(DEMO_DIR)/msat --name demo-msat --home $(DEMO_DIR)/home
 	CORRIDOR_HOME=$(DEMO_DIR)/home CORRIDOR_PORT=$(DEMO_PORT) CORRIDOR_TOKENS='{"$(DEMO_TOKEN)": "write"}' \
 	  $(BIN)/corridor serve > $(DEMO_DIR)/server.log 2>&1 & pid=$$!; \
-	  $(BIN)/corridor play --url http://127.0.0.1:$(DEMO_PORT) --token $(DEMO_TOKEN) --model demo-msat --wait 120; rc=$$?; \
+	  $(BIN)/corridor play --url http://127.0.0.1:$(DEMO_PORT) --token $(DEMO_TOKEN) --model demo-msat --wait 120 --stream; rc=$$?; \
 	  $(BIN)/corridor play --url http://127.0.0.1:$(DEMO_PORT) --token $(DEMO_TOKEN) --model $(EXPERT) || rc=1; \
 	  $(BIN)/python -c "import httpx; httpx.get('http://127.0.0.1:$(DEMO_PORT)/ui').raise_for_status()" || rc=1; \
 	  echo "dashboard of the demo server: http://127.0.0.1:$(DEMO_PORT)/ui  (token $(DEMO_TOKEN))"; \
@@ -48,7 +49,7 @@ demo: install
 	@echo "demo done: dataset, run and results under $(DEMO_DIR)"
 	@echo "serve it yourself:  CORRIDOR_HOME=$(DEMO_DIR)/home $(BIN)/corridor serve    (prints a token; API docs at http://127.0.0.1:8000/docs)"
 	@echo "dashboard:          http://127.0.0.1:8000/ui   (enter that token)"
-	@echo "play an episode:    CORRIDOR_TOKEN=<token> $(BIN)/corridor play --model demo-msat"
+	@echo "play an episode:    CORRIDOR_TOKEN=<token> $(BIN)/corridor play --model demo-msat [--stream]"
 
 bench: install
 	$(BIN)/python benchmarks/bench_datasets.py

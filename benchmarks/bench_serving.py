@@ -10,6 +10,7 @@ warm-up that fills each context:
 * a session step with 1 client (raw frames), its p50 against the in-process p50;
 * 8 concurrent clients (one session each, in processes of their own so no client GIL is measured):
   failures, p50/p99 and total steps/s against one client's (their steps share forward passes);
+* the same two over the session's WebSocket stream (one message per step, no HTTP request);
 * 1 client while a neighbour process burns one core: p50/p99 (what a shared machine does to the
   threads setting);
 * for the first T only: a base64 JSON step and a stateless /v1/act with a whole context.
@@ -25,6 +26,7 @@ import multiprocessing as mp
 import os
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 import tempfile
@@ -94,22 +96,35 @@ def in_process(run_dir: Path, context: int, seconds: float, threads: int, bf16: 
     return times
 
 
-def client_loop(url: str, context: int, seconds: float, start, raw: bool = True, seed: int = 0) -> tuple[list[float], int, float]:
+TRANSPORTS = ("raw", "json", "stream")  # a raw-frame HTTP step, a base64 JSON HTTP step, a message on the session's WebSocket
+
+
+def client_loop(url: str, context: int, seconds: float, start, transport: str = "raw", seed: int = 0) -> tuple[list[float], int, float]:
     """One client with its own session: fill the context, wait for the others, then step for ``seconds``.
     -> (latencies of the good steps, failed steps, the seconds it stepped)."""
+    from websockets.sync.client import connect
+
     frames = np.random.default_rng(seed).integers(0, 256, (64, 3, 72, 128), dtype=np.uint8)
     times, failures = [], 0
-    with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30) as c:
+    headers = {"Authorization": f"Bearer {TOKEN}"}
+    with httpx.Client(base_url=url, headers=headers, timeout=30) as c:
         sid = c.post("/v1/sessions", json={"model": "bench", "greedy": True}).raise_for_status().json()["id"]
+        ws = connect(f"{url.replace('http', 'ws', 1)}/v1/sessions/{sid}/stream", additional_headers=headers, max_size=None) \
+            if transport == "stream" else None
 
-        def step(i):
-            if raw:
-                return c.post(f"/v1/sessions/{sid}/step", params={"reward": 0.01}, content=frames[i % 64].tobytes(),
-                              headers={"content-type": "application/octet-stream"})
-            return c.post(f"/v1/sessions/{sid}/step", json={"frame": base64.b64encode(frames[i % 64].tobytes()).decode(), "reward": 0.01})
+        def step(i) -> bool:
+            if transport == "stream":
+                ws.send(struct.pack("<d", 0.01) + frames[i % 64].tobytes())
+                return "status" not in json.loads(ws.recv(timeout=30))
+            if transport == "raw":
+                r = c.post(f"/v1/sessions/{sid}/step", params={"reward": 0.01}, content=frames[i % 64].tobytes(),
+                           headers={"content-type": "application/octet-stream"})
+            else:
+                r = c.post(f"/v1/sessions/{sid}/step", json={"frame": base64.b64encode(frames[i % 64].tobytes()).decode(), "reward": 0.01})
+            return r.status_code == 200
 
         for i in range(context + 1):  # fill the context
-            step(i).raise_for_status()
+            assert step(i), "a warm-up step failed"
         start.wait()
         t_start = time.perf_counter()
         t_end = t_start + seconds
@@ -117,8 +132,8 @@ def client_loop(url: str, context: int, seconds: float, start, raw: bool = True,
         while time.perf_counter() < t_end:
             t0 = time.perf_counter()
             try:
-                ok = step(i).status_code == 200
-            except httpx.HTTPError:
+                ok = step(i)
+            except (httpx.HTTPError, OSError, TimeoutError):
                 ok = False
             if ok:
                 times.append(time.perf_counter() - t0)
@@ -126,22 +141,24 @@ def client_loop(url: str, context: int, seconds: float, start, raw: bool = True,
                 failures += 1
             i += 1
         wall = time.perf_counter() - t_start
+        if ws is not None:
+            ws.close()
         c.delete(f"/v1/sessions/{sid}")
     return times, failures, wall
 
 
-def _client_process(url, context, seconds, start, seed, out) -> None:
-    out.put(client_loop(url, context, seconds, start, True, seed))
+def _client_process(url, context, seconds, start, seed, transport, out) -> None:
+    out.put(client_loop(url, context, seconds, start, transport, seed))
 
 
-def clients(url: str, n: int, context: int, seconds: float, raw: bool = True) -> tuple[list[float], float, int]:
+def clients(url: str, n: int, context: int, seconds: float, transport: str = "raw") -> tuple[list[float], float, int]:
     """n clients at once (one: in this process; more: one process each) -> latencies, total steps/s, failures."""
     if n == 1:
-        results = [client_loop(url, context, seconds, threading.Barrier(1), raw)]
+        results = [client_loop(url, context, seconds, threading.Barrier(1), transport)]
     else:
         ctx = mp.get_context("spawn")
         start, out = ctx.Barrier(n + 1), ctx.Queue()
-        procs = [ctx.Process(target=_client_process, args=(url, context, seconds, start, k, out)) for k in range(n)]
+        procs = [ctx.Process(target=_client_process, args=(url, context, seconds, start, k, transport, out)) for k in range(n)]
         for p in procs:
             p.start()
         start.wait()
@@ -188,13 +205,14 @@ def measure(url: str, run_dir: Path, K: int, seconds: float, threads: int, bf16:
     lp50, lp99 = percentiles(local)
     rows = [(f"in-process step (act_together, {'bf16' if bf16 else 'fp32'}, {threads} thread(s))", lp50, lp99, len(local) / sum(local),
              1.0, "")]
-    one, one_rate, one_fail = clients(url, 1, K, seconds)
-    p50, p99 = percentiles(one)
-    rows.append(("session step, raw frame, 1 client", p50, p99, one_rate, p50 / lp50, f"{one_fail} failed"))
-    many, rate, failures = clients(url, CLIENTS, K, seconds)
-    p50, p99 = percentiles(many)
-    rows.append((f"session step, raw frame, {CLIENTS} clients at once", p50, p99, rate, p50 / lp50,
-                 f"{failures} failed; {rate / one_rate:.2f}x one client's steps/s"))
+    for transport, name in (("raw", "session step, raw frame"), ("stream", "session stream (WebSocket), raw frame")):
+        one, rate, fail = clients(url, 1, K, seconds, transport)
+        p50, p99 = percentiles(one)
+        rows.append((f"{name}, 1 client", p50, p99, rate, p50 / lp50, f"{fail} failed"))
+        many, many_rate, failures = clients(url, CLIENTS, K, seconds, transport)
+        p50, p99 = percentiles(many)
+        rows.append((f"{name}, {CLIENTS} clients at once", p50, p99, many_rate, p50 / lp50,
+                     f"{failures} failed; {many_rate / rate:.2f}x one client's steps/s"))
     stop = mp.get_context("spawn").Event()
     neighbour = mp.get_context("spawn").Process(target=_burn, args=(stop,))
     neighbour.start()
@@ -206,7 +224,7 @@ def measure(url: str, run_dir: Path, K: int, seconds: float, threads: int, bf16:
     p50, p99 = percentiles(busy)
     rows.append(("session step, 1 client, a neighbour burning a core", p50, p99, busy_rate, p50 / lp50, f"{busy_fail} failed"))
     if extras:
-        times, rate, _ = clients(url, 1, K, seconds, raw=False)
+        times, rate, _ = clients(url, 1, K, seconds, "json")
         p50, p99 = percentiles(times)
         rows.append(("session step, base64 JSON frame, 1 client", p50, p99, rate, p50 / lp50, ""))
         frames = np.random.default_rng(1).integers(0, 256, (K, 3, 72, 128), dtype=np.uint8)

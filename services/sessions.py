@@ -70,6 +70,23 @@ def _contexts_runner(model, bf16: bool):
     return run
 
 
+MAX_ABS_REWARD = 1e4  # a step's reward of the previous action, either way (the step route and the stream)
+STREAM_STEP_BYTES = 8 + FRAME_BYTES  # a stream message: the reward as a little-endian float64, then the frame
+
+
+def decode_stream_step(message: bytes | None) -> tuple[np.ndarray, float]:
+    """One binary message of a session stream -> (frame, reward of the previous action)."""
+    if message is None or len(message) != STREAM_STEP_BYTES:
+        got = "a text message" if message is None else f"{len(message)} bytes"
+        raise Invalid(f"a stream step is one binary message of {STREAM_STEP_BYTES} bytes: the previous action's reward "
+                      f"as a little-endian float64, then the frame ({FRAME_BYTES} bytes, uint8, "
+                      f"{'x'.join(map(str, OBS_SHAPE))} CHW); got {got}")
+    reward = float(np.frombuffer(message, "<f8", count=1)[0])
+    if not np.isfinite(reward) or abs(reward) > MAX_ABS_REWARD:
+        raise Invalid(f"reward: must be finite and within +-{MAX_ABS_REWARD:g}, got {reward!r}", field="reward")
+    return decode_frame(message[8:]), reward
+
+
 def decode_frame(data: bytes) -> np.ndarray:
     if len(data) != FRAME_BYTES:
         raise Invalid(f"frame: expected {FRAME_BYTES} bytes (uint8, {'x'.join(map(str, OBS_SHAPE))} CHW), got {len(data)}")

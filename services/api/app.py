@@ -23,11 +23,11 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import compile_path
 
 from services.api import routes
-from services.api.deps import submit_admitted
+from services.api.deps import error_detail, submit_admitted
 from services.api.routes.evaluations import evaluation_params
 from services.api.schemas import EvaluationRequest
 from services.catalog import Catalog
-from services.errors import Busy, ServiceError, message
+from services.errors import Busy, ServiceError
 from services.jobs import JobManager
 from services.schedules import Scheduler
 from services.sessions import Sessions
@@ -158,11 +158,8 @@ def _not_found_page(path: str) -> HTMLResponse:
 async def _service_error(request: Request, exc: ServiceError):
     """Every domain error: its kind's status; the detail is the message, or the list naming where
     when the error names a request field (and always for 422: a 422's detail is a list)."""
-    detail = message(exc)
-    if exc.field is not None or exc.status == 422:
-        detail = [{"loc": ["body"] + ([exc.field] if exc.field else []), "msg": detail, "type": "value_error"}]
     retry_after = getattr(exc, "retry_after", None)
-    return JSONResponse({"detail": detail}, status_code=exc.status,
+    return JSONResponse({"detail": error_detail(exc)}, status_code=exc.status,
                         headers={"Retry-After": str(retry_after)} if retry_after is not None else None)
 
 

@@ -14,7 +14,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from services.api.schemas import ErrorResponse
 from services.catalog import Catalog
-from services.errors import Conflict, Invalid, NotFound, Unreadable, message
+from services.errors import Conflict, Invalid, NotFound, ServiceError, Unreadable, message
 from services.jobs import JobManager
 from services.limits import admit_job
 from services.schedules import Scheduler
@@ -94,6 +94,15 @@ async def calling_token(settings: SettingsDep, credentials: Annotated[Optional[H
     return token_id(credentials.credentials)
 
 
+def stream_caller(settings: Settings, headers) -> str:
+    """The id of the token on a WebSocket handshake's ``Authorization: Bearer`` header (read scope at
+    least; the same 401s as a route's)."""
+    scheme, _, token = headers.get("authorization", "").partition(" ")
+    credentials = HTTPAuthorizationCredentials(scheme=scheme, credentials=token.strip()) if scheme and token.strip() else None
+    scope_of(settings.tokens, credentials)
+    return token_id(credentials.credentials)
+
+
 Read = [Depends(read_scope)]
 Write = [Depends(write_scope)]
 Caller = Annotated[str, Depends(calling_token)]
@@ -112,6 +121,16 @@ ERROR_STATUSES = {
     422: "the request is not valid: `detail` lists each field and what is wrong",
     429: "the job queue or the session limit is full; try again later",
 }
+
+
+def error_detail(exc: ServiceError):
+    """A domain error's ``detail``: the message, or the list naming where when the error names a
+    request field (and always for 422: a 422's detail is a list). The REST handler and the session
+    stream both word errors with it."""
+    detail = message(exc)
+    if exc.field is not None or exc.status == 422:
+        detail = [{"loc": ["body"] + ([exc.field] if exc.field else []), "msg": detail, "type": "value_error"}]
+    return detail
 
 
 def errors(*statuses: int) -> dict[int | str, dict]:

@@ -1,9 +1,13 @@
-"""``corridor play``: an HTTP client loop. The environment runs here; each step sends the frame to
-a server session and applies the action it answers."""
+"""``corridor play``: a client loop. The environment runs here; each step sends the frame to a server
+session and applies the action it answers: one HTTP request per step, or with ``--stream`` one
+message per step on the session's WebSocket stream (no request per step)."""
 
 from __future__ import annotations
 
+import contextlib
+import json
 import logging
+import struct
 import time
 from typing import Annotated, Optional
 
@@ -23,6 +27,7 @@ def play(
     seed: Annotated[int, typer.Option(help="engine seed of the first episode (episode k: seed + k)")] = 0,
     target_rtg: TargetRtg = "auto",
     wait: Annotated[float, typer.Option(help="seconds to wait for the server to be ready")] = 0.0,
+    stream: Annotated[bool, typer.Option("--stream", help="step over the session's WebSocket stream instead of an HTTP request per step")] = False,
 ) -> None:
     """Play episodes here against a server: the environment runs locally, actions come from a session."""
     # lazy
@@ -51,20 +56,50 @@ def play(
                 fail(f"{r.status_code}: {r.text[:500]}")
             sid = r.json()["id"]
             obs, _ = env.reset(seed=seed + k)
-            total, reward, steps, done, info = 0.0, 0.0, 0, False, {}
+            total, steps, done, info = 0.0, 0, False, {}
             t0 = time.perf_counter()
-            while not done:
-                step = client.post(f"/v1/sessions/{sid}/step", params={"reward": reward}, content=obs.tobytes(),
-                                   headers={"content-type": "application/octet-stream"})
-                if step.status_code != 200:
-                    client.delete(f"/v1/sessions/{sid}")
-                    fail(f"step {steps}: {step.status_code}: {step.text[:500]}")
-                obs, reward, term, trunc, info = env.step(step.json()["sub_actions"])
-                total += reward
-                steps += 1
-                done = term or trunc
+            with _stepper(client, url, sid, headers, stream) as step:
+                reward = 0.0
+                while not done:
+                    status, body = step(obs, reward)
+                    if status != 200:
+                        client.delete(f"/v1/sessions/{sid}")
+                        fail(f"step {steps}: {status}: {str(body)[:500]}")
+                    obs, reward, term, trunc, info = env.step(body["sub_actions"])
+                    total += reward
+                    steps += 1
+                    done = term or trunc
             client.delete(f"/v1/sessions/{sid}")
             ms = (time.perf_counter() - t0) * 1000 / steps
             typer.echo(f"episode {k} (seed {seed + k}): return {total:.2f}, {steps} steps, {info.get('outcome', '?')}, "
                        f"{ms:.1f} ms per step (server + env)")
         env.close()
+
+
+@contextlib.contextmanager
+def _stepper(client, url: str, sid: str, headers: dict, stream: bool):
+    """``step(frame, reward) -> (status, body)`` for one session: an HTTP request per step, or one
+    message each way on the session's WebSocket stream (its replies carry ``status`` only on errors)."""
+    if not stream:
+        def step(obs, reward):
+            r = client.post(f"/v1/sessions/{sid}/step", params={"reward": reward}, content=obs.tobytes(),
+                            headers={"content-type": "application/octet-stream"})
+            return r.status_code, (r.json() if r.status_code == 200 else r.text)
+
+        yield step
+        return
+    # lazy: only streams need it
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    try:
+        ws = connect(f"{url.replace('http', 'ws', 1)}/v1/sessions/{sid}/stream", additional_headers=headers, max_size=None)
+    except InvalidStatus as exc:
+        fail(f"stream refused: {exc.response.status_code}: {exc.response.body.decode(errors='replace')[:500]}")
+    with ws:
+        def step(obs, reward):
+            ws.send(struct.pack("<d", reward) + obs.tobytes())
+            body = json.loads(ws.recv(timeout=60))
+            return body.get("status", 200), body
+
+        yield step

@@ -37,4 +37,7 @@ def serve(
     if token:
         typer.echo(f"no CORRIDOR_TOKENS set: generated a write token for this run:\n  export CORRIDOR_TOKEN={token}", err=True)
     app_ = create_app(settings)
-    uvicorn.run(app_, host=settings.host, port=settings.port, workers=1, log_level="info", timeout_graceful_shutdown=10)
+    # session streams: a message at most max_body_bytes, as a request body; no per-message deflate (clients offer it by
+    # default, and inflating each 27 KB frame on the event loop cost ~2 ms of a 7 ms stream step, measured)
+    uvicorn.run(app_, host=settings.host, port=settings.port, workers=1, log_level="info", timeout_graceful_shutdown=10,
+                ws_max_size=settings.max_body_bytes, ws_per_message_deflate=False)

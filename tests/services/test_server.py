@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import base64
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -204,6 +205,113 @@ def test_session_plays_a_whole_episode_like_local_play(server, model):
         done = term or trunc
     env.close()
     assert steps > 1 and np.array_equal(np.array(actions), np.array(local_actions)) and total == pytest.approx(local_total)
+
+
+def test_a_session_streamed_over_a_websocket_steps_as_its_http_steps_do(server, model):
+    """A session's steps over its WebSocket stream: the same actions as HTTP steps of an equal session
+    given the same frames and rewards; a malformed message is answered with a 422 naming the message
+    size, and the stream goes on; refusals before the upgrade carry the HTTP status and detail; a
+    session ended meanwhile answers 410 and the server closes the stream; a client that leaves
+    mid-step does not break the session."""
+    import json
+    import struct
+
+    from websockets.exceptions import ConnectionClosed, InvalidStatus
+    from websockets.sync.client import connect
+
+    from harness import WRITE
+    from workers.env import DeadlyCorridorEnv
+
+    ws_url = server.url.replace("http://", "ws://")
+
+    def stream(sid, token=READ):
+        return connect(f"{ws_url}/v1/sessions/{sid}/stream", additional_headers={"Authorization": f"Bearer {token}"},
+                       max_size=None, open_timeout=30)
+
+    def message(reward, frame):
+        return struct.pack("<d", reward) + frame.tobytes()
+
+    with server.client(READ) as c:
+        opened = c.post("/v1/sessions", json={"model": "tiny-msat", "target_rtg": 4.0, "greedy": True}).json()
+        sid = opened["id"]
+        assert opened["stream"]["path"] == f"/v1/sessions/{sid}/stream" and opened["stream"]["message_bytes"] == 8 + 3 * 72 * 128
+        env = DeadlyCorridorEnv()
+        obs, _ = env.reset(seed=5)
+        frames, rewards, actions = [], [], []
+        reward, done = 0.0, False
+        with stream(sid) as ws:
+            while not done and len(actions) < 40:
+                ws.send(message(reward, obs))
+                body = json.loads(ws.recv(timeout=60))
+                assert body["step"] == len(actions), body
+                frames.append(obs)
+                rewards.append(reward)
+                actions.append(body["sub_actions"])
+                obs, reward, term, trunc, _ = env.step(np.array(body["sub_actions"]))
+                done = term or trunc
+            # malformed messages: answered, and the stream goes on from where it was
+            ws.send("not a frame")
+            text_reply = json.loads(ws.recv(timeout=30))
+            assert text_reply["status"] == 422 and "27656 bytes" in text_reply["detail"][0]["msg"] and "text message" in text_reply["detail"][0]["msg"]
+            ws.send(b"\0" * 100)
+            short = json.loads(ws.recv(timeout=30))
+            assert short["status"] == 422 and "got 100 bytes" in short["detail"][0]["msg"]
+            ws.send(message(float("nan"), obs))
+            nan = json.loads(ws.recv(timeout=30))
+            assert nan["status"] == 422 and nan["detail"][0]["loc"] == ["body", "reward"]
+            ws.send(message(reward, obs))
+            assert json.loads(ws.recv(timeout=60))["step"] == len(actions)  # the bad messages took no step
+        env.close()
+        assert c.get(f"/v1/sessions/{sid}").json()["steps"] == len(actions) + 1
+        # the same frames and rewards through HTTP steps of an equal session: the same actions
+        twin = c.post("/v1/sessions", json={"model": "tiny-msat", "target_rtg": 4.0, "greedy": True}).json()["id"]
+        for frame, r, action in zip(frames, rewards, actions):
+            step = c.post(f"/v1/sessions/{twin}/step", params={"reward": r}, content=frame.tobytes(),
+                          headers={"content-type": "application/octet-stream"})
+            assert step.json()["sub_actions"] == action
+        assert len(actions) > 5
+        # refused before the upgrade, with the HTTP status and detail a step would get
+        for token, status, words in [("nope", 401, "unknown bearer token"), (WRITE, 404, sid)]:
+            with pytest.raises(InvalidStatus) as refused:
+                stream(sid, token)
+            assert refused.value.response.status_code == status and words in refused.value.response.body.decode()
+        # a client that leaves with its step unanswered; the session goes on
+        with stream(sid) as ws:
+            ws.send(message(0.0, frames[0]))
+        for _ in range(100):
+            if c.get(f"/v1/sessions/{sid}").json()["steps"] == len(actions) + 2:
+                break
+            time.sleep(0.1)
+        assert c.get(f"/v1/sessions/{sid}").json()["steps"] == len(actions) + 2
+        # ended meanwhile: the step answers 410 and the server closes the stream
+        with stream(sid) as ws:
+            assert c.delete(f"/v1/sessions/{sid}").json()["state"] == "closed"
+            ws.send(message(0.0, frames[0]))
+            gone = json.loads(ws.recv(timeout=30))
+            assert gone["status"] == 410 and "closed" in gone["detail"]
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=30)
+            assert closed.value.rcvd.code == 1000
+        with pytest.raises(InvalidStatus) as refused:
+            stream(sid)
+        assert refused.value.response.status_code == 410
+        c.delete(f"/v1/sessions/{twin}")
+
+
+def test_corridor_play_plays_the_same_episode_over_http_and_over_the_stream(server, model):
+    """`corridor play` (the client loop users run): the same greedy episode, step for step, whichever
+    transport carries its steps."""
+    import subprocess
+
+    from harness import CORRIDOR
+
+    outputs = {}
+    for transport in ([], ["--stream"]):
+        run = subprocess.run([CORRIDOR, "play", "--url", server.url, "--token", READ, "--model", "tiny-msat", "--target-rtg", "4",
+                              "--seed", "11", *transport], capture_output=True, text=True, timeout=300)
+        assert run.returncode == 0, run.stderr[-2000:]
+        outputs[tuple(transport)] = run.stdout.split(", ")[:3]  # "episode 0 (seed 11): return R", "N steps", outcome
+    assert outputs[()] == outputs[("--stream",)] and outputs[()][0].startswith("episode 0 (seed 11): return"), outputs
 
 
 def test_json_frames_act_and_bad_frames(server, model):

@@ -1,22 +1,23 @@
-"""Inference routes: sessions that keep a playing client's context (open, step one frame, close) and the
-stateless /v1/act, which answers a Decision Transformer's action for a whole context. A session is
-its opening token's: for another token it does not exist (404)."""
+"""Inference routes: sessions that keep a playing client's context (open, step one frame, close), a
+session's steps streamed over one WebSocket, and the stateless /v1/act, which answers a Decision
+Transformer's action for a whole context. A session is its opening token's: for another token it
+does not exist (404)."""
 
 import base64
 import binascii
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query, Request
+from fastapi import APIRouter, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from datasets.schema import ACTION_NVEC, OBS_SHAPE
-from services.api.deps import Caller, CatalogDep, JobId, Read, SessionsDep, SettingsDep, errors, named_in
+from services.api.deps import Caller, CatalogDep, JobId, Read, SessionsDep, SettingsDep, error_detail, errors, named_in, stream_caller
 from services.api.schemas import ActRequest, SessionRequest, StepRequest
-from services.errors import Invalid
+from services.errors import Gone, Invalid, NotFound, ServiceError
 from services.policy_factory import DT
-from services.sessions import FRAME_BYTES, action_json, decode_frame
+from services.sessions import FRAME_BYTES, MAX_ABS_REWARD, STREAM_STEP_BYTES, action_json, decode_frame, decode_stream_step
 
 router = APIRouter(tags=["inference"])
 
@@ -26,7 +27,9 @@ def open_session(req: SessionRequest, settings: SettingsDep, sessions: SessionsD
     with named_in("model"):
         session = sessions.open(req.model, target_rtg=req.target_rtg, greedy=req.greedy, seed=req.seed, owner=owner)
     return {"id": session.id, "model": session.model, "target_rtg": session.target_rtg, "ttl_s": settings.session_ttl_s,
-            "frame": {"bytes": FRAME_BYTES, "dtype": "uint8", "shape": list(OBS_SHAPE)}}
+            "frame": {"bytes": FRAME_BYTES, "dtype": "uint8", "shape": list(OBS_SHAPE)},
+            "stream": {"path": f"/v1/sessions/{session.id}/stream", "message_bytes": STREAM_STEP_BYTES,
+                       "message": "the previous action's reward (little-endian float64), then the frame"}}
 
 
 @router.get("/v1/sessions/{session_id}", dependencies=Read, responses=errors(401, 404, 422))
@@ -43,7 +46,7 @@ step_body = {"requestBody": {"required": True, "content": {
              responses=errors(401, 404, 410, 413, 415, 422))
 async def session_step(session_id: JobId, request: Request, sessions: SessionsDep, owner: Caller,
                        reward: Annotated[float, Query(description="reward of the previous action (raw frames only)",
-                                                      allow_inf_nan=False, ge=-1e4, le=1e4)] = 0.0) -> dict:
+                                                      allow_inf_nan=False, ge=-MAX_ABS_REWARD, le=MAX_ABS_REWARD)] = 0.0) -> dict:
     """One frame in (raw 27,648 bytes as application/octet-stream, or base64 JSON), the action out."""
     sessions.get(session_id, owner)  # 404 (not this token's) or 410 before the frame is read
     body = await request.body()
@@ -61,6 +64,50 @@ async def session_step(session_id: JobId, request: Request, sessions: SessionsDe
     else:
         raise HTTPException(415, "content-type must be application/octet-stream (raw frame) or application/json (base64 frame)")
     return await run_in_threadpool(sessions.step, session_id, frame, reward, owner)
+
+
+@router.websocket("/v1/sessions/{session_id}/stream")
+async def session_stream(websocket: WebSocket, session_id: str) -> None:
+    """A session's steps over one WebSocket: what ``POST .../step`` answers, without an HTTP request
+    per step (measured in ``benchmarks/bench_serving.py``).
+
+    The handshake carries ``Authorization: Bearer <token>`` (the session's token); a missing or
+    unknown token, or a session that is not this token's, or has ended, is refused before the
+    upgrade with the HTTP status and body a step would get (401, 404, 410). Then each step is one
+    binary message of ``STREAM_STEP_BYTES``: the previous action's reward as a little-endian
+    float64, then the raw frame. Each is answered by one text message, the step's JSON, or
+    ``{"status": 422, "detail": [...]}`` for a malformed message (the stream goes on: nothing of
+    the session is lost); a session that ends meanwhile (closed, expired) answers its status and
+    the server closes the stream (code 1000). Steps of one stream run one at a time, batched with
+    other sessions' steps as HTTP steps are."""
+    state = websocket.app.state
+    owner = stream_caller(state.settings, websocket.headers)  # before accept: refused as an HTTP error
+    state.sessions.get(session_id, owner)
+    await websocket.accept()
+    while True:
+        message = await websocket.receive()
+        if message["type"] == "websocket.disconnect":
+            return
+        try:
+            frame, reward = decode_stream_step(message.get("bytes"))
+            reply = await run_in_threadpool(state.sessions.step, session_id, frame, reward, owner)
+        except ServiceError as exc:
+            reply = {"status": exc.status, "detail": error_detail(exc)}
+            if isinstance(exc, (NotFound, Gone)):  # the session ended meanwhile: nothing more to step
+                await _send(websocket, reply)
+                await websocket.close(1000, f"session {session_id}: {exc.status}")
+                return
+        if not await _send(websocket, reply):
+            return
+
+
+async def _send(websocket: WebSocket, reply: dict) -> bool:
+    """Send one reply; False when the client has gone (its step has still been taken)."""
+    try:
+        await websocket.send_json(reply)
+        return True
+    except (WebSocketDisconnect, OSError):
+        return False
 
 
 @router.delete("/v1/sessions/{session_id}", dependencies=Read, responses=errors(401, 404, 410, 422))
