@@ -24,11 +24,11 @@ from experiments.stats import bootstrap_mean, paired_difference
 LABELS = {("baseline", "standard"): ("Baseline", "PE"), ("baseline", "none"): ("Baseline", "No PE"),
           ("msat", "standard"): ("M-SAT", "PE"), ("msat", "none"): ("M-SAT", "No PE"),
           ("mat", "standard"): ("MAT", "PE"), ("mat", "none"): ("MAT", "No PE"),
-          ("mat", "action-fourier"): ("Action PE", "PE"), ("msat", "action-fourier"): ("M-SAT + Action PE", "PE"),
+          ("mat", "action-fourier"): ("MAT", "Action PE"), ("msat", "action-fourier"): ("M-SAT", "Action PE"),
           ("grouped", "standard"): ("Grouped", "PE"), ("grouped", "none"): ("Grouped", "No PE")}
 THESIS = {("Baseline", "PE"): "10.22 ± 3.2", ("Baseline", "No PE"): "3.60 ± 1.5", ("M-SAT", "PE"): "14.88 ± 0.44",
           ("M-SAT", "No PE"): "16.17 ± 0.33", ("MAT", "PE"): "12.28 ± 3.1", ("MAT", "No PE"): "4.68 ± 2.79",
-          ("Action PE", "PE"): "8.0 ± 2.77"}
+          ("MAT", "Action PE"): "8.0 ± 2.77"}
 # (a, b): a - b on shared (seed, episode) pairs, wherever the plan has both
 COMPARISONS = (
     (("msat", "standard"), ("baseline", "standard")), (("mat", "standard"), ("baseline", "standard")),
