@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import fcntl
 import hashlib
 import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +49,28 @@ def sha256_of(path: Path, block: int = 1 << 20) -> str:
         while chunk := f.read(block):
             h.update(chunk)
     return h.hexdigest()
+
+
+WRITERS_LOCK = ".writers.lock"  # every open shard writer holds it shared; recovery holds it exclusively
+RECOVERY_WAIT_S = 60.0  # how long recovery waits for a writer still running (a crashed server's orphaned actor)
+
+
+def hold_writers_lock(directory: Path, exclusive: bool = False, wait_s: float = 0.0):
+    """An open file holding the dataset's writers lock (``flock``: released by ``close()`` or by the
+    holder's death, however it dies). Shared: a shard writer. Exclusive: recovery, which so knows
+    that no writer of the dataset is alive; it waits up to ``wait_s`` for one, then raises."""
+    handle = open(Path(directory) / WRITERS_LOCK, "a+")
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            fcntl.flock(handle, (fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH) | fcntl.LOCK_NB)
+            return handle
+        except BlockingIOError:
+            if time.monotonic() >= deadline:
+                handle.close()
+                raise DatasetError(f"{directory}: a writer of this dataset is still running after {wait_s:g} s "
+                                   f"(it holds {WRITERS_LOCK}); recover the dataset once it has stopped") from None
+            time.sleep(0.05)
 
 
 def remove_temporaries(directory: Path, slots: range) -> list[Path]:
@@ -148,6 +172,7 @@ class ShardWriter:
         if self.path.exists():
             raise DatasetError(f"{self.path}: shard already exists; each slot is written once")
         self._compression = compression_kwargs(codec, level)
+        self._lock = hold_writers_lock(self.directory)  # until the shard is renamed into place or dropped
         self._h5 = h5py.File(self.tmp_path, "w", libver="latest")
         self._h5.attrs["format_version"] = 1
         self._h5.attrs["codec"] = codec
@@ -243,6 +268,7 @@ class ShardWriter:
             ds.resize(self.episodes, axis=0)
         self._h5.close()
         os.replace(self.tmp_path, self.path)
+        self._lock.close()
         return ShardInfo(
             file=self.file,
             steps=steps,
@@ -258,6 +284,7 @@ class ShardWriter:
             self._h5.close()
         finally:
             self.tmp_path.unlink(missing_ok=True)
+            self._lock.close()
 
     def __enter__(self) -> "ShardWriter":
         return self
@@ -306,24 +333,34 @@ class DatasetWriter:
         return ShardWriter(self.directory, slot, self.manifest.codec["name"], self.manifest.codec["level"])
 
     @classmethod
-    def recover(cls, directory: Path) -> tuple["DatasetWriter", list[ShardInfo]]:
-        """After a crash of the coordinator (no writer of this dataset alive): commit the shards
-        that writers had closed (renamed into place) but the coordinator had not committed yet,
-        and delete what was still being written. Committed shards are not touched."""
+    def recover(cls, directory: Path, wait_s: float = RECOVERY_WAIT_S) -> tuple["DatasetWriter", list[ShardInfo]]:
+        """After a crash of the coordinator: commit the shards that writers had closed (renamed
+        into place) but the coordinator had not committed yet, and delete what was still being
+        written. Committed shards are not touched. A writer can outlive its crashed server for a
+        few seconds (a Ray actor notices late that its node is gone) and go on writing shards, so
+        recovery first waits, up to ``wait_s``, until no writer holds the dataset's writers lock."""
         directory = Path(directory)
         writer = cls(directory, Manifest.load(directory))
-        remove_all_temporaries(directory)
-        listed = {s.file for s in writer.manifest.shards}
-        adopted = []
-        for path in sorted(directory.glob("shard-*.h5")):
-            if path.name in listed or not SHARD_NAME_RE.match(path.name):
-                continue
-            info = read_closed_shard(path)
-            writer.commit(info)
-            adopted.append(info)
+        with hold_writers_lock(directory, exclusive=True, wait_s=wait_s):
+            remove_all_temporaries(directory)
+            listed = {s.file for s in writer.manifest.shards}
+            adopted = []
+            for path in sorted(directory.glob("shard-*.h5")):
+                if path.name in listed or not SHARD_NAME_RE.match(path.name):
+                    continue
+                info = read_closed_shard(path)
+                writer._commit(info)
+                adopted.append(info)
         return writer, adopted
 
     def commit(self, info: ShardInfo) -> None:
+        """List a closed shard in the manifest, as a writer (under the writers lock, shared: a commit
+        never interleaves with a recovery, and a coordinator that outlived its server fails here
+        instead of overwriting the recovered manifest)."""
+        with hold_writers_lock(self.directory):
+            self._commit(info)
+
+    def _commit(self, info: ShardInfo) -> None:
         if any(s.file == info.file for s in self.manifest.shards):
             raise DatasetError(f"{self.directory / info.file}: shard already committed")
         self.manifest.shards.append(info.entry())

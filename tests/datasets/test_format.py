@@ -216,6 +216,7 @@ def test_recover_commits_closed_shards_and_drops_open_ones(tmp_path):
     open_ = ShardWriter(directory, slot=2)
     open_.add_episode(synthetic_episode(6, seed=200))
     open_._h5.flush()
+    open_._lock.close()  # its process died mid-shard: the writers lock went with it, the temporary file stayed
     assert not verify_dataset(directory).ok
     _, adopted = DatasetWriter.recover(directory)
     assert [(a.file, a.steps, a.episodes) for a in adopted] == [("shard-000001.h5", 15, 3)]
@@ -224,6 +225,46 @@ def test_recover_commits_closed_shards_and_drops_open_ones(tmp_path):
         assert ds.num_steps == 12 + 15 and len(ds.episode_lengths) == 5
     _, again = DatasetWriter.recover(directory)
     assert again == []
+
+
+def _write_a_shard_slowly(directory, ready, release) -> None:
+    from datasets import ShardWriter
+
+    writer = ShardWriter(directory, slot=1)
+    writer.add_episode(synthetic_episode(5, seed=300))
+    ready.set()
+    release.wait(30)
+    writer.add_episode(synthetic_episode(3, seed=301))
+    writer.close()
+
+
+def test_recovery_waits_for_a_writer_that_outlived_its_coordinator(tmp_path):
+    """A crashed server's rollout actor can go on writing for a few seconds (seen in the restart
+    test: a shard written after recovery had run, left half-written). Recovery waits for every live
+    writer (the writers lock), names the lock when one is still running at its deadline, and then
+    adopts what that writer closed, leaving no temporary file."""
+    import multiprocessing as mp
+    import threading
+
+    from datasets import DatasetWriter
+
+    directory = write_synthetic(tmp_path / "d", [[5, 7]])
+    ctx = mp.get_context("fork")
+    ready, release = ctx.Event(), ctx.Event()
+    orphan = ctx.Process(target=_write_a_shard_slowly, args=(directory, ready, release))
+    orphan.start()
+    try:
+        assert ready.wait(30)
+        with pytest.raises(DatasetError, match=r"still running after 0.2 s \(it holds \.writers\.lock\)"):
+            DatasetWriter.recover(directory, wait_s=0.2)
+        assert (directory / ".shard-000001.h5.tmp").exists()  # the refused recovery touched nothing
+        threading.Timer(0.5, release.set).start()
+        _, adopted = DatasetWriter.recover(directory, wait_s=30)
+    finally:
+        release.set()
+        orphan.join(30)
+    assert [(a.file, a.steps, a.episodes) for a in adopted] == [("shard-000001.h5", 8, 2)]
+    assert verify_dataset(directory).ok and not list(directory.glob(".*.tmp"))
 
 
 def test_dataset_errors_survive_pickling():
