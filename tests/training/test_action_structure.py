@@ -11,6 +11,7 @@ import pytest
 
 from conftest import run_cli
 from datasets import DatasetWriter, EpisodeBuffer, TrajectoryDataset, verify_dataset
+from datasets.writer import WRITERS_LOCK
 from training.action_structure import VALUES, StructureSettings, affinity_matrix, analyse, resolve_groups, write_report
 from training.config import preset_config
 
@@ -184,7 +185,8 @@ def test_the_cached_analysis_is_computed_once_per_manifest_beside_it(tmp_path, m
         assert action_structure.cached_analysis(ds) == results[0] and len(calls) == 1
     cache = directory / action_structure.CACHE_NAME
     assert json.loads(cache.read_text())["manifest_sha256"] == results[0]["manifest_sha256"]
-    assert sorted(p.name for p in directory.iterdir()) == sorted(["manifest.json", "shard-000000.h5", cache.name])
+    written = sorted(p.name for p in directory.iterdir() if p.name != WRITERS_LOCK)  # the lock: the shard writers'
+    assert written == sorted(["manifest.json", "shard-000000.h5", cache.name])
     # the manifest changes (a shard committed later): the cache is stale and computed again
     writer = DatasetWriter(directory, Manifest.load(directory))
     shard = writer.shard_writer(1)
