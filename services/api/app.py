@@ -330,6 +330,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.add_exception_handler(ServiceError, _service_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
 
+    app.include_router(routes.inference.router)  # first: a playing client's steps are the most frequent requests (routes match in order)
     app.include_router(routes.ops.router)
     app.include_router(routes.rollouts.router)
     app.include_router(routes.datasets.router)
@@ -337,7 +338,6 @@ def create_app(settings: Settings) -> FastAPI:
     app.include_router(routes.models.router)
     app.include_router(routes.evaluations.router)
     app.include_router(routes.schedules.router)
-    app.include_router(routes.inference.router)
     app.include_router(routes.analyses.router)
     app.include_router(routes.media.router)
     app.include_router(routes.ui.router)
