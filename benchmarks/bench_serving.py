@@ -26,7 +26,6 @@ import multiprocessing as mp
 import os
 import shutil
 import signal
-import struct
 import subprocess
 import sys
 import tempfile
@@ -96,13 +95,13 @@ def in_process(run_dir: Path, context: int, seconds: float, threads: int, bf16: 
     return times
 
 
-TRANSPORTS = ("raw", "json", "stream")  # a raw-frame HTTP step, a base64 JSON HTTP step, a message on the session's WebSocket
-
-
 def client_loop(url: str, context: int, seconds: float, start, transport: str = "raw", seed: int = 0) -> tuple[list[float], int, float]:
-    """One client with its own session: fill the context, wait for the others, then step for ``seconds``.
+    """One client with its own session (``transport``: "raw" or "json" HTTP steps, or "stream" messages on its
+    WebSocket): fill the context, wait for the others, then step for ``seconds``.
     -> (latencies of the good steps, failed steps, the seconds it stepped)."""
     from websockets.sync.client import connect
+
+    from services.sessions import encode_stream_step
 
     frames = np.random.default_rng(seed).integers(0, 256, (64, 3, 72, 128), dtype=np.uint8)
     times, failures = [], 0
@@ -114,7 +113,7 @@ def client_loop(url: str, context: int, seconds: float, start, transport: str = 
 
         def step(i) -> bool:
             if transport == "stream":
-                ws.send(struct.pack("<d", 0.01) + frames[i % 64].tobytes())
+                ws.send(encode_stream_step(frames[i % 64], 0.01))
                 return "status" not in json.loads(ws.recv(timeout=30))
             if transport == "raw":
                 r = c.post(f"/v1/sessions/{sid}/step", params={"reward": 0.01}, content=frames[i % 64].tobytes(),

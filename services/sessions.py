@@ -74,6 +74,11 @@ MAX_ABS_REWARD = 1e4  # a step's reward of the previous action, either way (the 
 STREAM_STEP_BYTES = 8 + FRAME_BYTES  # a stream message: the reward as a little-endian float64, then the frame
 
 
+def encode_stream_step(frame: np.ndarray, reward: float) -> bytes:
+    """One binary message of a session stream (what a client sends): the reward, then the frame."""
+    return np.float64(reward).astype("<f8").tobytes() + np.ascontiguousarray(frame, np.uint8).tobytes()
+
+
 def decode_stream_step(message: bytes | None) -> tuple[np.ndarray, float]:
     """One binary message of a session stream -> (frame, reward of the previous action)."""
     if message is None or len(message) != STREAM_STEP_BYTES:

@@ -7,7 +7,6 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import struct
 import time
 from typing import Annotated, Optional
 
@@ -92,13 +91,15 @@ def _stepper(client, url: str, sid: str, headers: dict, stream: bool):
     from websockets.exceptions import InvalidStatus
     from websockets.sync.client import connect
 
+    from services.sessions import encode_stream_step
+
     try:
         ws = connect(f"{url.replace('http', 'ws', 1)}/v1/sessions/{sid}/stream", additional_headers=headers, max_size=None)
     except InvalidStatus as exc:
         fail(f"stream refused: {exc.response.status_code}: {exc.response.body.decode(errors='replace')[:500]}")
     with ws:
         def step(obs, reward):
-            ws.send(struct.pack("<d", reward) + obs.tobytes())
+            ws.send(encode_stream_step(obs, reward))
             body = json.loads(ws.recv(timeout=60))
             return body.get("status", 200), body
 
