@@ -6,7 +6,9 @@ Factory's own sampler, in one run on the same cores, so the ratios compare.
 
 Figures, each in steady state (start-up excluded):
 * raw env steps/s: W processes stepping random actions (no policy, no writing), measured before
-  and after the rollouts; the ratios use their mean;
+  and after the rollouts; the ratios use their mean. Once with 1 env per process (the ratios'
+  reference) and once with E envs stepped round-robin, as an actor steps them (more engines per
+  core cost more per step: their caches compete);
 * rollout steps/s: `roll_out` (W Ray actors x E envs, one batched policy call per step, zstd-3
   shards) in each inference mode, and the fast one again with ``--fast-envs`` envs per worker,
   between the progress reports at 20% and at 90% of the steps (Ray is started once, before, and not
@@ -16,8 +18,10 @@ Figures, each in steady state (start-up excluded):
   inference worker, the same network (convnet_simple, GRU 512) with the expert's weights, 1 torch
   thread per process as Sample Factory sets it; agent steps/s (x4 = frames/s);
 * PSS per rollout actor (median and max of samples taken during each rollout);
-* the ceiling the policy's FLOPs allow: raw stepping plus the policy at the matmul peak measured
-  here (bf16 where the CPU runs it natively, fp32 elsewhere).
+* shard writing: one core's ms per step to write the rollout's own episodes again with its codec;
+* the ceiling: core time per step of the engines at E envs per process, plus the policy at the
+  matmul peak measured here (bf16 where the CPU runs it natively, fp32 elsewhere), plus the shard
+  writing; as a ratio to raw stepping (1 env), the most a rollout that writes its shards can reach.
 
 Where a rollout step's time goes (env, each part of the policy, sampling, shard writing, Ray):
 ``benchmarks/profile_rollout.py``.
@@ -39,37 +43,76 @@ import psutil
 POLICY_FLOP_PER_STEP = 21.3e6  # conv 15.5M + fc 2.4M + GRU 3.1M + heads, multiply-adds x 2
 
 
-def _raw_worker(seconds: float, seed: int, out) -> None:
+def _raw_worker(seconds: float, seed: int, envs: int, out) -> None:
+    """Random actions on ``envs`` engines stepped round-robin in one process, as a rollout actor steps its envs."""
     from workers.env import ACTION_NVEC, DeadlyCorridorEnv
 
-    env = DeadlyCorridorEnv()
+    games = [DeadlyCorridorEnv() for _ in range(envs)]
     rng = np.random.default_rng(seed)
-    env.reset(seed=seed)
+    for i, env in enumerate(games):
+        env.reset(seed=seed * 1000 + i)
 
     def run(duration: float) -> tuple[int, float]:
         n, t = 0, time.perf_counter()
         while time.perf_counter() - t < duration:
-            _, _, term, trunc, _ = env.step(rng.integers(0, ACTION_NVEC))
-            n += 1
-            if term or trunc:
-                env.reset()
+            for env in games:
+                _, _, term, trunc, _ = env.step(rng.integers(0, ACTION_NVEC))
+                n += 1
+                if term or trunc:
+                    env.reset()
         return n, time.perf_counter() - t
 
-    run(min(2.0, seconds / 5))  # warm-up: the engine's start and first episodes
+    run(min(2.0, seconds / 5))  # warm-up: the engines' start and first episodes
     n, dt = run(seconds)
     out.put(n / dt)
-    env.close()
+    for env in games:
+        env.close()
 
 
-def raw_env_steps_per_second(processes: int, seconds: float) -> float:
+def raw_env_steps_per_second(processes: int, seconds: float, envs: int = 1) -> float:
     q = mp.Queue()
-    procs = [mp.Process(target=_raw_worker, args=(seconds, i, q)) for i in range(processes)]
+    procs = [mp.Process(target=_raw_worker, args=(seconds, i, envs, q)) for i in range(processes)]
     for p in procs:
         p.start()
     rates = [q.get() for _ in procs]
     for p in procs:
         p.join()
     return sum(rates)
+
+
+def shard_writing_ms_per_step(dataset: Path, steps: int = 3000) -> tuple[float, str]:
+    """One core's ms per step to write the frames of a rollout's own dataset again, whole episodes into
+    a shard with the dataset's codec (what an actor's ``add_episode`` does for every step), and the codec."""
+    import torch
+
+    from datasets import TrajectoryDataset
+    from datasets.writer import EpisodeBuffer, ShardWriter
+
+    torch.set_num_threads(1)
+    ds = TrajectoryDataset.open(dataset)
+    codec = ds.manifest.codec
+    episodes = []
+    for ep in ds.iter_episodes():
+        episodes.append(ep)
+        if sum(len(e.actions) for e in episodes) >= steps:
+            break
+    buffers = []
+    for ep in episodes:
+        buf = EpisodeBuffer(seed=ep.seed, policy_id=ep.policy_id)
+        n = len(ep)
+        for t in range(n):
+            last = t == n - 1
+            buf.add(ep.obs[t], ep.actions[t], float(ep.rewards[t]), ep.final_obs if last else ep.obs[t + 1],
+                    bool(ep.terminated[t]), bool(ep.truncated[t]))
+        buffers.append(buf)
+    with tempfile.TemporaryDirectory() as tmp:
+        writer = ShardWriter(Path(tmp), 0, codec["name"], codec["level"])
+        t = time.perf_counter()
+        for buf in buffers:
+            writer.add_episode(buf)
+        writer.close()
+        dt = time.perf_counter() - t
+    return 1e3 * dt / sum(len(b) for b in buffers), f"{codec['name']}-{codec['level']}" if codec["level"] is not None else codec["name"]
 
 
 def _tree_cpu_seconds() -> float:
@@ -215,6 +258,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         raw_before = raw_env_steps_per_second(W, args.raw_seconds)
+        raw_e_before = raw_env_steps_per_second(W, args.raw_seconds, E)
         import ray
 
         ensure_ray()
@@ -223,25 +267,32 @@ def main() -> None:
             rollouts = {(m, e): rollout(args.policy, W, e, args.steps, m, tmp) for m, e in runs}
         finally:
             ray.shutdown()
+        write_ms, codec = shard_writing_ms_per_step(tmp / f"rollout-{runs[0][0]}-{runs[0][1]}")
         sf = sample_factory_sampler(args.policy, W, E, args.sf_seconds, tmp) if args.sf_seconds else float("nan")
+        raw_e_after = raw_env_steps_per_second(W, args.raw_seconds, E)
         raw_after = raw_env_steps_per_second(W, args.raw_seconds)
-    raw = (raw_before + raw_after) / 2
+    raw, raw_e = (raw_before + raw_after) / 2, (raw_e_before + raw_e_after) / 2
     peak = matmul_peak_gflops(native)
-    policy_s = POLICY_FLOP_PER_STEP / (peak * 1e9)  # per step, one core
-    ceiling = W / (W / raw + policy_s)  # core-seconds per step: raw stepping's plus the policy's
+    policy_ms = 1e3 * POLICY_FLOP_PER_STEP / (peak * 1e9)  # per step, one core
+    # core-ms per step, the W cores busy: the engines stepped as an actor steps them, the policy at the peak, the writing
+    ceiling = W / (W / raw_e + (policy_ms + write_ms) / 1e3)
     print(f"# rollout benchmark: {cpu_model()}, {psutil.cpu_count()} cores ({why}); {W} workers x {E} envs, policy {args.policy}")
-    print(f"raw env steps/s ({W} processes, random actions, no policy, no writing)    {raw:8.0f}   "
-          f"(before {raw_before:.0f}, after {raw_after:.0f})")
+    print(f"raw env steps/s ({W} processes x 1 env, random actions, no policy, no writing)   {raw:8.0f}   "
+          f"(before {raw_before:.0f}, after {raw_after:.0f}): the ratios' reference")
+    print(f"raw env steps/s ({W} processes x {E} envs round-robin, as an actor steps them)       {raw_e:8.0f}   "
+          f"(before {raw_e_before:.0f}, after {raw_e_after:.0f}), ratio to raw {raw_e / raw:.2f}")
     for (m, e), r in rollouts.items():
         pss_text = f"PSS per actor median {np.median(r['pss']):.0f} MB, max {np.max(r['pss']):.0f} MB" if r["pss"] else "PSS not sampled"
-        print(f"rollout steps/s (expert, inference {m:5s}, {W} Ray actors x {e:2d} envs, zstd shards) {r['sps']:8.0f}   "
+        print(f"rollout steps/s (expert, inference {m:5s}, {W} Ray actors x {e:2d} envs, {codec} shards) {r['sps']:8.0f}   "
               f"ratio to raw {r['sps'] / raw:.2f}   cores busy {r['cpu_share']:.0%}   {pss_text}")
     print(f"Sample Factory sampler (SyncSamplingAPI: {W} workers x {E} envs, 2 splits, 1 inference worker, expert weights)"
           f" {sf:8.0f} agent steps/s = {4 * sf:.0f} frames/s; corridor on the same cores: "
           + ", ".join(f"{m} x{e} {r['sps'] / sf:.2f}x" for (m, e), r in rollouts.items()))
-    print(f"ceiling from the policy's FLOPs: {POLICY_FLOP_PER_STEP / 1e6:.1f} MFLOP/step at the measured {'bf16' if native else 'fp32'} "
-          f"matmul peak {peak:.0f} GFLOP/s/core = {policy_s * 1e3:.3f} ms/step -> {ceiling:.0f} steps/s, ratio {ceiling / raw:.2f} "
-          f"(shard writing not counted)")
+    print(f"shard writing ({codec}, whole episodes of the rollout's own frames, 1 core): {write_ms:.3f} ms/step")
+    print(f"ceiling: the engines at {E} envs per process ({1e3 * W / raw_e:.3f} core-ms/step) + the policy's "
+          f"{POLICY_FLOP_PER_STEP / 1e6:.1f} MFLOP/step at the measured {'bf16' if native else 'fp32'} matmul peak "
+          f"{peak:.0f} GFLOP/s/core ({policy_ms:.3f} ms) + the shard writing ({write_ms:.3f} ms) -> {ceiling:.0f} steps/s, "
+          f"ratio to raw {ceiling / raw:.2f} (without the writing: {W / (W / raw_e + policy_ms / 1e3) / raw:.2f})")
 
 
 if __name__ == "__main__":

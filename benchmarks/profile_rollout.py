@@ -15,9 +15,9 @@ wrap the real code (the profile's own wrappers; nothing in the package is instru
 * episodes: buffers and copies in ``BatchedEpisodes.step`` (all of ``step`` but the env and the policy);
 * shards: ``add_episode`` (compression) and ``close`` (flush, SHA-256).
 
-Ray and its IPC are measured apart (``--ray-steps``): the CPU seconds that the driver and Ray's own
-processes (GCS, raylet, agents) use per env step during a real 2-actor ``roll_out``, and the
-actors' share of the machine. Figures are ms of wall time per env step in each process.
+Ray and its IPC are measured apart (``--ray-steps``): the CPU ms per env step of the actors, their
+engines, the driver and Ray's own processes (GCS, raylet, agents) during a real ``roll_out``, in
+its steady state. The other figures are ms of wall time per env step in each process.
 """
 
 from __future__ import annotations
@@ -145,38 +145,46 @@ def profile(policy: str, processes: int, envs: int, steps: int, warmup: int, inf
 
 
 def ray_overhead(policy: str, workers: int, envs: int, steps: int, inference: str) -> dict:
-    """CPU s per env step of the driver and of Ray's own processes, during a real roll_out."""
+    """CPU ms per env step of the actors, their engines, the driver and Ray's own processes, during a
+    real roll_out, between the progress reports at 20% and at 90% of its steps (at its end the
+    actors and engines are gone, and the report names no actors)."""
     from workers.rollout import RolloutConfig, roll_out
 
     me = psutil.Process()
-    samples: list[tuple[float, int, dict[int, float]]] = []
+    samples: list[tuple[float, int, dict[int, tuple[str, float]]]] = []
+    actors: set[int] = set()
 
-    def cpu_of_tree() -> dict[int, float]:
+    def cpu_of_tree() -> dict[int, tuple[str, float]]:
         cpu = {}
         for p in [me, *me.children(recursive=True)]:
             try:
-                name = p.name()
-                if "vizdoom" in name:
-                    continue
                 t = p.cpu_times()
-                cpu[p.pid] = (name, t.user + t.system)
+                cpu[p.pid] = (p.name(), t.user + t.system)
             except psutil.Error:
                 pass
         return cpu
 
     def on_progress(p) -> None:
-        samples.append((time.perf_counter(), p.steps_written, cpu_of_tree(), dict(p.worker_pids)))
+        samples.append((time.perf_counter(), p.steps_written, cpu_of_tree()))
+        actors.update(p.worker_pids.values())
 
     with tempfile.TemporaryDirectory() as tmp:
         roll_out(RolloutConfig(out=Path(tmp) / "r", steps=steps, policy=policy, workers=workers, envs_per_worker=envs,
                                inference=inference), on_progress)
-    (t0, s0, c0, _), (t1, s1, c1, pids) = samples[len(samples) // 5], samples[-1]
-    actors = set(pids.values())
+    (t0, s0, c0) = next(x for x in samples if x[1] >= 0.2 * steps)
+    (t1, s1, c1) = [x for x in samples if x[1] <= 0.9 * steps][-1]
     by_kind: dict[str, float] = collections.defaultdict(float)
     for pid, (name, cpu) in c1.items():
         if pid not in c0:
             continue
-        kind = "actors" if pid in actors else ("driver (coordinator)" if pid == me.pid else "ray daemons")
+        if pid in actors:
+            kind = "actors"
+        elif "vizdoom" in name:
+            kind = "engines (vizdoom)"
+        elif pid == me.pid:
+            kind = "driver (coordinator)"
+        else:
+            kind = "ray daemons"
         by_kind[kind] += cpu - c0[pid][1]
     steps_done = s1 - s0
     return {k: v / steps_done * 1e3 for k, v in by_kind.items()} | {"steps/s": steps_done / (t1 - t0)}
