@@ -45,9 +45,9 @@ POLICY_FLOP_PER_STEP = 21.3e6  # conv 15.5M + fc 2.4M + GRU 3.1M + heads, multip
 
 def _raw_worker(seconds: float, seed: int, envs: int, out) -> None:
     """Random actions on ``envs`` engines stepped round-robin in one process, as a rollout actor steps its envs."""
-    from workers.env import ACTION_NVEC, DeadlyCorridorEnv
+    from workers.doom import ACTION_NVEC, DeadlyCorridor
 
-    games = [DeadlyCorridorEnv() for _ in range(envs)]
+    games = [DeadlyCorridor() for _ in range(envs)]
     rng = np.random.default_rng(seed)
     for i, env in enumerate(games):
         env.reset(seed=seed * 1000 + i)

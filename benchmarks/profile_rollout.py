@@ -74,7 +74,7 @@ def _hook_module(module, name: str, timers: Timers) -> None:
 
 
 def _instrument(worker, timers: Timers) -> None:
-    import workers.env
+    import workers.doom
     from datasets.writer import ShardWriter
 
     episodes = worker.episodes
@@ -82,8 +82,8 @@ def _instrument(worker, timers: Timers) -> None:
         env._game = _TimedGame(env._game, timers)
         env.step = timers.wrap("env: rest of step", env.step)
         env.reset = timers.wrap("env: reset (new episode)", env.reset)
-    resize = workers.env.preprocess_frame
-    workers.env.preprocess_frame = timers.wrap("env: frame (get_state + resize)", resize)
+    resize = workers.doom.preprocess_frame
+    workers.doom.preprocess_frame = timers.wrap("env: frame (get_state + resize)", resize)
     policy = episodes.policy
     net = policy.net
     if hasattr(net, "normalize"):  # the exact net: its normaliser is a method of its own

@@ -55,7 +55,7 @@ class Session:
 
 
 def action_json(action) -> dict:
-    from workers.env import BUTTONS, action_to_buttons
+    from workers.doom import BUTTONS, action_to_buttons
 
     return {"action": dict(zip(SUB_ACTIONS, map(int, action))), "sub_actions": [int(a) for a in action],
             "buttons": dict(zip(BUTTONS, action_to_buttons(action)))}

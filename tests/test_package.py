@@ -70,3 +70,17 @@ def test_a_request_is_validated_without_torch_or_ray():
             "print(sorted(m for m in ('torch', 'ray', 'vizdoom', 'gymnasium') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True).stdout
     assert out.strip() == "[]", out
+
+
+def test_a_rollout_actor_loads_neither_gymnasium_nor_opencv():
+    """A rollout actor steps ``workers.doom`` engines: importing gymnasium would import its wrappers
+    and through them OpenCV, ~27 MB of private memory in every actor that uses neither. What the
+    actor's process imports (its class's module, and one engine stepped) is checked in a fresh
+    interpreter; the gymnasium face, ``workers.env``, does load them."""
+    code = ("import sys; from workers.rollout_worker import RolloutWorker; from workers.doom import DeadlyCorridor; "
+            "env = DeadlyCorridor(); env.reset(seed=1); env.step((0, 1, 0, 1)); env.close(); "
+            "print(sorted(m for m in ('gymnasium', 'cv2', 'workers.env') if m in sys.modules)); "
+            "import workers.env; print(sorted(m for m in ('gymnasium', 'cv2') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True).stdout.split("\n")
+    assert out[0] == "[]", out
+    assert out[1] == "['cv2', 'gymnasium']", out  # the check would see them if they were loaded

@@ -14,7 +14,8 @@ from typing import Callable, Protocol
 import numpy as np
 
 from datasets import EpisodeBuffer
-from workers.env import ACTION_NVEC, OBS_SHAPE, DeadlyCorridorEnv
+from datasets.schema import ACTION_NVEC, OBS_SHAPE
+from workers.doom import DeadlyCorridor
 
 
 class BatchedPolicy(Protocol):
@@ -75,7 +76,7 @@ class BatchedEpisodes:
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        self.envs = [DeadlyCorridorEnv() for _ in range(num_envs)]
+        self.envs = [DeadlyCorridor() for _ in range(num_envs)]
         self.policy = policy
         self.seed_of = seed_of
         self.record = record

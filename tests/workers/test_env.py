@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from workers.env import BUTTONS, ENV_ID, DeadlyCorridorEnv, action_to_buttons
+from workers.doom import BUTTONS, action_to_buttons
+from workers.env import ENV_ID, DeadlyCorridorEnv
 
 
 def _rollout(env, seed: int, actions) -> tuple[list[np.ndarray], list[float], list[tuple[bool, bool]]]:
@@ -131,7 +132,7 @@ def test_the_frame_gather_picks_the_pixels_cv2_nearest_resize_picks():
     neighbours, it must give cv2.resize(INTER_NEAREST)'s bytes (what Sample Factory's wrapper calls)."""
     import cv2
 
-    from workers.env import SCREEN_SHAPE, preprocess_frame
+    from workers.doom import SCREEN_SHAPE, preprocess_frame
 
     rng = np.random.default_rng(0)
     for _ in range(5):
