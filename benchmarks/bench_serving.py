@@ -35,6 +35,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import psutil
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -95,10 +96,10 @@ def in_process(run_dir: Path, context: int, seconds: float, threads: int, bf16: 
     return times
 
 
-def client_loop(url: str, context: int, seconds: float, start, transport: str = "raw", seed: int = 0) -> tuple[list[float], int, float]:
+def client_loop(url: str, context: int, seconds: float, start, transport: str = "raw", seed: int = 0) -> tuple[list[float], int, float, float]:
     """One client with its own session (``transport``: "raw" or "json" HTTP steps, or "stream" messages on its
     WebSocket): fill the context, wait for the others, then step for ``seconds``.
-    -> (latencies of the good steps, failed steps, the seconds it stepped)."""
+    -> (latencies of the good steps, failed steps, the seconds it stepped, the CPU seconds it used meanwhile)."""
     from websockets.sync.client import connect
 
     from services.sessions import encode_stream_step
@@ -125,6 +126,7 @@ def client_loop(url: str, context: int, seconds: float, start, transport: str = 
         for i in range(context + 1):  # fill the context
             assert step(i), "a warm-up step failed"
         start.wait()
+        cpu_start = time.process_time()
         t_start = time.perf_counter()
         t_end = t_start + seconds
         i = 0
@@ -140,20 +142,29 @@ def client_loop(url: str, context: int, seconds: float, start, transport: str = 
                 failures += 1
             i += 1
         wall = time.perf_counter() - t_start
+        cpu = time.process_time() - cpu_start
         if ws is not None:
             ws.close()
         c.delete(f"/v1/sessions/{sid}")
-    return times, failures, wall
+    return times, failures, wall, cpu
 
 
 def _client_process(url, context, seconds, start, seed, transport, out) -> None:
     out.put(client_loop(url, context, seconds, start, transport, seed))
 
 
-def clients(url: str, n: int, context: int, seconds: float, transport: str = "raw") -> tuple[list[float], float, int]:
-    """n clients at once (one: in this process; more: one process each) -> latencies, total steps/s, failures."""
+def clients(url: str, n: int, context: int, seconds: float, transport: str = "raw",
+            server_pid: int | None = None) -> tuple[list[float], float, int, str]:
+    """n clients at once (one: in this process; more: one process each) -> latencies, total steps/s, failures,
+    and where the CPU went: the server's and the clients' CPU ms per step while they stepped."""
+    server = psutil.Process(server_pid) if server_pid else None
+    marks: list[float] = []  # the server's CPU seconds when the clients start stepping, and when they have stopped
+
+    def mark() -> None:
+        marks.append(sum(server.cpu_times()[:2]) if server else float("nan"))
+
     if n == 1:
-        results = [client_loop(url, context, seconds, threading.Barrier(1), transport)]
+        results = [client_loop(url, context, seconds, threading.Barrier(1, action=mark), transport)]
     else:
         ctx = mp.get_context("spawn")
         start, out = ctx.Barrier(n + 1), ctx.Queue()
@@ -161,11 +172,16 @@ def clients(url: str, n: int, context: int, seconds: float, transport: str = "ra
         for p in procs:
             p.start()
         start.wait()
+        mark()
         results = [out.get() for _ in procs]
         for p in procs:
             p.join()
+    mark()  # (the clients' closing requests included: a handful)
+    server_cpu = marks[1] - marks[0]
     times = [x for r in results for x in r[0]]
-    return times, sum(len(r[0]) / r[2] for r in results), sum(r[1] for r in results)
+    steps = max(1, len(times))
+    cpu = f"CPU ms/step: server {1e3 * server_cpu / steps:.2f}, clients {1e3 * sum(r[3] for r in results) / steps:.2f}"
+    return times, sum(len(r[0]) / r[2] for r in results), sum(r[1] for r in results), cpu
 
 
 def _burn(stop) -> None:
@@ -199,31 +215,31 @@ def stop_server(server: subprocess.Popen) -> None:
         os.killpg(server.pid, signal.SIGKILL)
 
 
-def measure(url: str, run_dir: Path, K: int, seconds: float, threads: int, bf16: bool, extras: bool) -> list[tuple]:
+def measure(url: str, server_pid: int, run_dir: Path, K: int, seconds: float, threads: int, bf16: bool, extras: bool) -> list[tuple]:
     local = in_process(run_dir, K, seconds, threads, bf16)
     lp50, lp99 = percentiles(local)
     rows = [(f"in-process step (act_together, {'bf16' if bf16 else 'fp32'}, {threads} thread(s))", lp50, lp99, len(local) / sum(local),
              1.0, "")]
     for transport, name in (("raw", "session step, raw frame"), ("stream", "session stream (WebSocket), raw frame")):
-        one, rate, fail = clients(url, 1, K, seconds, transport)
+        one, rate, fail, cpu = clients(url, 1, K, seconds, transport, server_pid)
         p50, p99 = percentiles(one)
-        rows.append((f"{name}, 1 client", p50, p99, rate, p50 / lp50, f"{fail} failed"))
-        many, many_rate, failures = clients(url, CLIENTS, K, seconds, transport)
+        rows.append((f"{name}, 1 client", p50, p99, rate, p50 / lp50, f"{fail} failed; {cpu}"))
+        many, many_rate, failures, cpu = clients(url, CLIENTS, K, seconds, transport, server_pid)
         p50, p99 = percentiles(many)
         rows.append((f"{name}, {CLIENTS} clients at once", p50, p99, many_rate, p50 / lp50,
-                     f"{failures} failed; {many_rate / rate:.2f}x one client's steps/s"))
+                     f"{failures} failed; {many_rate / rate:.2f}x one client's steps/s; {cpu}"))
     stop = mp.get_context("spawn").Event()
     neighbour = mp.get_context("spawn").Process(target=_burn, args=(stop,))
     neighbour.start()
     try:
-        busy, busy_rate, busy_fail = clients(url, 1, K, seconds)
+        busy, busy_rate, busy_fail, _ = clients(url, 1, K, seconds)
     finally:
         stop.set()
         neighbour.join()
     p50, p99 = percentiles(busy)
     rows.append(("session step, 1 client, a neighbour burning a core", p50, p99, busy_rate, p50 / lp50, f"{busy_fail} failed"))
     if extras:
-        times, rate, _ = clients(url, 1, K, seconds, "json")
+        times, rate, _, _ = clients(url, 1, K, seconds, "json")
         p50, p99 = percentiles(times)
         rows.append(("session step, base64 JSON frame, 1 client", p50, p99, rate, p50 / lp50, ""))
         frames = np.random.default_rng(1).integers(0, 256, (K, 3, 72, 128), dtype=np.uint8)
@@ -261,7 +277,7 @@ def main() -> None:
         for k, threads in enumerate(int(t) for t in args.threads.split(",")):
             server, url = start_server(home, threads, tmp / "server.log")
             try:
-                rows = measure(url, run_dir, K, seconds, threads, bf16, extras=k == 0)
+                rows = measure(url, server.pid, run_dir, K, seconds, threads, bf16, extras=k == 0)
             finally:
                 stop_server(server)
             print(f"\nCORRIDOR_TORCH_THREADS={threads}\n\n| path | p50 ms | p99 ms | steps/s | p50 / in-process p50 | |\n|---|---|---|---|---|---|")
