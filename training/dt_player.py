@@ -19,7 +19,8 @@ concurrent sessions in one CNN pass and one transformer pass per context length)
 several stateless contexts at once (:func:`act_on_contexts`); each player or request still
 chooses with its own generator, so an action does not depend on what it was batched with.
 ``bf16=True`` runs them in a bf16 copy of the model that computes what bf16 autocast would, without
-its per-op cost (:func:`serving_model`);
+its per-op cost (:func:`serving_model`); at the full context, its transformer pass runs as a traced
+graph (:func:`last_step_logits`), which releases the GIL, so batches run side by side on the cores;
 evaluation keeps :meth:`DecisionTransformerPolicy.act` in fp32, so recorded results stand.
 """
 
@@ -28,6 +29,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import threading
+import warnings
 import weakref
 from collections import deque
 from pathlib import Path
@@ -133,6 +135,7 @@ def act_on_contexts(model: DecisionTransformer, contexts: Sequence[Context], *, 
 
 _SERVING: "weakref.WeakKeyDictionary[DecisionTransformer, DecisionTransformer]" = weakref.WeakKeyDictionary()
 _SERVING_LOCK = threading.Lock()  # the server runs batches of one model side by side
+_SERVING_COPIES: "weakref.WeakSet[DecisionTransformer]" = weakref.WeakSet()  # frozen: their weights never change
 
 
 def serving_model(model: DecisionTransformer, bf16: bool) -> DecisionTransformer:
@@ -156,6 +159,7 @@ def serving_model(model: DecisionTransformer, bf16: bool) -> DecisionTransformer
                         setattr(module, name, _Bf16Linear(child))
             twin.freeze_first_conv()
             _SERVING[model] = twin
+            _SERVING_COPIES.add(twin)
         return _SERVING[model]
 
 
@@ -173,7 +177,7 @@ class _Bf16Linear(torch.nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x.to(torch.bfloat16)
-        if self.packed is not None:
+        if self.packed is not None and not torch.jit.is_tracing():  # a trace cannot hold oneDNN's opaque tensor
             return torch.ops.mkldnn._linear_pointwise(x, self.packed, self.bias, "none", [], "")
         return F.linear(x, self.weight, self.bias)
 
@@ -190,6 +194,71 @@ def _packed_weight(weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Ten
     except RuntimeError:  # a build without the kernel for this dtype or CPU
         return None
     return packed if same else None
+
+
+class _LastStep(torch.nn.Module):
+    """What a trace records: the last step's logits of a context given as state embeddings."""
+
+    def __init__(self, net: DecisionTransformer):
+        super().__init__()
+        self.net = net
+
+    def forward(self, rtg: torch.Tensor, actions: torch.Tensor, timesteps: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        return self.run(self.net, rtg, actions, timesteps, states)
+
+    @staticmethod
+    def run(net: DecisionTransformer, rtg, actions, timesteps, states) -> torch.Tensor:
+        """The eager pass (what the wrapper records)."""
+        return net(rtg, None, actions, timesteps, inference=True, states=states, last_step_only=True)
+
+
+@dataclasses.dataclass
+class _Trace:
+    graph: "torch.jit.ScriptModule | None"  # None: tracing failed or did not give the eager logits
+    exact: dict[int, bool]  # batch size -> whether the graph gave exactly the eager logits at it
+
+
+_TRACED: "weakref.WeakKeyDictionary[DecisionTransformer, _Trace]" = weakref.WeakKeyDictionary()
+
+
+def last_step_logits(net: DecisionTransformer, rtg: torch.Tensor, actions: torch.Tensor, timesteps: torch.Tensor,
+                     states: torch.Tensor) -> torch.Tensor:
+    """``net(rtg, None, actions, timesteps, inference=True, states=states, last_step_only=True)``: (b, 1, heads).
+
+    For a serving copy (:func:`serving_model`) at the full context (every step of an episode past
+    its first ``context_len``), a graph traced once runs instead of the eager pass. The traced graph
+    runs its ops without holding the GIL, so two batches run side by side on two cores (the eager
+    pass spends about half its time in Python, under the GIL: two threads got 1.06x one thread's
+    steps, traced 2.0x), and it skips the modules' Python calls (~17% of the pass). The pass has
+    no branch on values, so a graph that gives exactly the eager logits once at a batch size gives
+    them at every input of that size: it is used at a batch size only after that check (the
+    first call at each size runs both); otherwise that size stays eager. It runs the Linears'
+    plain bf16 kernel, which gives the packed kernel's answer bit for bit (:func:`_packed_weight`
+    keeps a packed weight only then)."""
+    B, K = states.shape[:2]
+    args = (rtg, actions, timesteps, states)
+    if K != net.cfg.context_len or net not in _SERVING_COPIES:
+        return _LastStep.run(net, *args)
+    trace = _TRACED.get(net)
+    if trace is None or B not in trace.exact:
+        with _SERVING_LOCK:
+            trace = _TRACED.get(net)
+            if trace is None:
+                with warnings.catch_warnings():  # the tracer's notes on shapes read as Python ints: checked per batch size
+                    warnings.simplefilter("ignore")
+                    try:
+                        graph = torch.jit.trace(_LastStep(net), args, check_trace=False)
+                    except RuntimeError:
+                        graph = None
+                trace = _TRACED[net] = _Trace(graph, {})
+            if B not in trace.exact:
+                want = _LastStep.run(net, *args)
+                try:
+                    trace.exact[B] = trace.graph is not None and torch.equal(trace.graph(*args), want)
+                except RuntimeError:  # a shape the trace fixed
+                    trace.exact[B] = False
+                return want
+    return trace.graph(*args) if trace.exact[B] else _LastStep.run(net, *args)
 
 
 def _rows_by_length(lengths: Sequence[int]) -> dict[int, list[int]]:
@@ -280,7 +349,7 @@ def act_together(players: Sequence[DecisionTransformerPolicy], obs: np.ndarray, 
     for rows in _rows_by_length([len(p._states[0]) for p in players]).values():
         group = [players[j] for j in rows]
         rtg, states, a, t = _stacked_contexts([(p, 0) for p in group])
-        logits = net(rtg, None, a, t, inference=True, states=states, last_step_only=True)[:, -1].float()  # (b, sum of head sizes)
+        logits = last_step_logits(net, rtg, a, t, states)[:, -1].float()  # (b, sum of head sizes)
         for row, (j, p) in enumerate(zip(rows, group)):
             chosen, _ = choose_actions(model.heads, logits[row:row + 1], p.greedy, p.generator)  # (1, 4)
             out[j] = chosen[0].numpy()

@@ -140,6 +140,37 @@ def test_the_serving_copy_computes_what_bf16_autocast_computes_bit_for_bit(varia
     assert model.frozen_first_conv is None  # the model itself is untouched: it may still train
 
 
+@pytest.mark.parametrize("variant,pe", [("baseline", "standard"), ("msat", "none"), ("mat", "action-fourier"), ("grouped", "standard")])
+def test_at_the_full_context_the_serving_copy_runs_a_traced_graph_that_gives_the_eager_logits(variant, pe):
+    """training.dt_player.last_step_logits traces the serving copy's pass once at the full context
+    (the graph runs without the GIL) and checks it against the eager pass at each new batch size,
+    on that call's input only; here it must give the eager logits on other inputs of those sizes
+    too. Shorter contexts and a model that is not a frozen serving copy run eagerly."""
+    from training.dt_player import _TRACED, last_step_logits, serving_model
+
+    model = _model(variant, pe)  # context_len 6
+    twin = serving_model(model, True)
+    for B, seed in [(1, 11), (3, 12), (1, 13), (3, 14)]:
+        rtg, obs, actions, t = _batch(B, 6, seed=seed)
+        with torch.inference_mode():
+            states = twin.encode_states(obs)
+            want = twin(rtg, None, actions, t, inference=True, states=states, last_step_only=True)
+            got = last_step_logits(twin, rtg, actions, t, states)
+        assert got.shape == (B, 1, sum(model.heads.sizes)) and torch.equal(got, want)
+    trace = _TRACED[twin]
+    assert isinstance(trace.graph, torch.jit.ScriptModule) and trace.exact == {1: True, 3: True}
+    rtg, obs, actions, t = _batch(2, 4, seed=15)
+    with torch.inference_mode():
+        states = twin.encode_states(obs)
+        assert torch.equal(last_step_logits(twin, rtg, actions, t, states),
+                           twin(rtg, None, actions, t, inference=True, states=states, last_step_only=True))
+        rtg, obs, actions, t = _batch(2, 6, seed=16)
+        fp32_states = model.encode_states(obs)
+        assert torch.equal(last_step_logits(model, rtg, actions, t, fp32_states),
+                           model(rtg, None, actions, t, inference=True, states=fp32_states, last_step_only=True))
+    assert trace.exact == {1: True, 3: True} and model not in _TRACED
+
+
 def test_weight_decay_only_on_matrices():
     model = _model("msat", "standard")
     decay, no_decay = model.param_groups(0.1)
