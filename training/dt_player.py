@@ -19,8 +19,9 @@ concurrent sessions in one CNN pass and one transformer pass per context length)
 several stateless contexts at once (:func:`act_on_contexts`); each player or request still
 chooses with its own generator, so an action does not depend on what it was batched with.
 ``bf16=True`` runs them in a bf16 copy of the model that computes what bf16 autocast would, without
-its per-op cost (:func:`serving_model`); at the full context, its transformer pass runs as a traced
-graph (:func:`last_step_logits`), which releases the GIL, so batches run side by side on the cores;
+its per-op cost (:func:`serving_model`); its one-frame CNN pass and, at the full context, its
+transformer pass run as traced graphs (:func:`encode_frames`, :func:`last_step_logits`), which
+release the GIL, so batches run side by side on the cores;
 evaluation keeps :meth:`DecisionTransformerPolicy.act` in fp32, so recorded results stand.
 """
 
@@ -197,7 +198,7 @@ def _packed_weight(weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Ten
 
 
 class _LastStep(torch.nn.Module):
-    """What a trace records: the last step's logits of a context given as state embeddings."""
+    """A serving pass as a module, for the tracer: the last step's logits of a context given as state embeddings."""
 
     def __init__(self, net: DecisionTransformer):
         super().__init__()
@@ -208,57 +209,86 @@ class _LastStep(torch.nn.Module):
 
     @staticmethod
     def run(net: DecisionTransformer, rtg, actions, timesteps, states) -> torch.Tensor:
-        """The eager pass (what the wrapper records)."""
         return net(rtg, None, actions, timesteps, inference=True, states=states, last_step_only=True)
+
+
+class _Encode(torch.nn.Module):
+    """A serving pass as a module, for the tracer: frames (b, 1, 3, 72, 128) uint8 -> state embeddings (b, 1, C)."""
+
+    def __init__(self, net: DecisionTransformer):
+        super().__init__()
+        self.net = net
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.run(self.net, frames)
+
+    @staticmethod
+    def run(net: DecisionTransformer, frames) -> torch.Tensor:
+        return net.encode_states(frames)
 
 
 @dataclasses.dataclass
 class _Trace:
-    graph: "torch.jit.ScriptModule | None"  # None: tracing failed or did not give the eager logits
-    exact: dict[int, bool]  # batch size -> whether the graph gave exactly the eager logits at it
+    graph: "torch.jit.ScriptModule | None"  # None: tracing failed
+    exact: dict[int, bool]  # batch size -> whether the graph gave exactly the eager answer at it
 
 
-_TRACED: "weakref.WeakKeyDictionary[DecisionTransformer, _Trace]" = weakref.WeakKeyDictionary()
+_TRACED: "weakref.WeakKeyDictionary[DecisionTransformer, dict[type, _Trace]]" = weakref.WeakKeyDictionary()
 
 
-def last_step_logits(net: DecisionTransformer, rtg: torch.Tensor, actions: torch.Tensor, timesteps: torch.Tensor,
-                     states: torch.Tensor) -> torch.Tensor:
-    """``net(rtg, None, actions, timesteps, inference=True, states=states, last_step_only=True)``: (b, 1, heads).
+def _through_trace(net: DecisionTransformer, pass_: type, args: tuple) -> torch.Tensor:
+    """``pass_.run(net, *args)`` for a serving copy, through a graph of the pass traced once (per copy
+    and pass), at each batch size only once it has given exactly the eager answer there.
 
-    For a serving copy (:func:`serving_model`) at the full context (every step of an episode past
-    its first ``context_len``), a graph traced once runs instead of the eager pass. The traced graph
-    runs its ops without holding the GIL, so two batches run side by side on two cores (the eager
-    pass spends about half its time in Python, under the GIL: two threads got 1.06x one thread's
-    steps, traced 2.0x), and it skips the modules' Python calls (~17% of the pass). The pass has
-    no branch on values, so a graph that gives exactly the eager logits once at a batch size gives
-    them at every input of that size: it is used at a batch size only after that check (the
-    first call at each size runs both); otherwise that size stays eager. It runs the Linears'
-    plain bf16 kernel, which gives the packed kernel's answer bit for bit (:func:`_packed_weight`
-    keeps a packed weight only then)."""
-    B, K = states.shape[:2]
-    args = (rtg, actions, timesteps, states)
-    if K != net.cfg.context_len or net not in _SERVING_COPIES:
-        return _LastStep.run(net, *args)
-    trace = _TRACED.get(net)
+    A traced graph runs its ops without holding the GIL, so two batches run side by side on two
+    cores (the eager passes spend about half their time in Python, under the GIL: two threads got
+    1.06x one thread's steps, traced 2.0x), and it skips the modules' Python calls. The passes have
+    no branch on values, so a graph that gives the eager answer bit for bit once at a batch size
+    gives it at every input of that size: the first call at each size runs both and compares;
+    a size where they differ (or a shape the trace fixed) stays eager. The Linears run their plain
+    bf16 kernel in a trace, which gives the packed kernel's answer bit for bit
+    (:func:`_packed_weight` keeps a packed weight only then)."""
+    B = args[-1].shape[0]
+    trace = _TRACED.get(net, {}).get(pass_)
     if trace is None or B not in trace.exact:
         with _SERVING_LOCK:
-            trace = _TRACED.get(net)
-            if trace is None:
+            traces = _TRACED.setdefault(net, {})
+            if pass_ not in traces:
                 with warnings.catch_warnings():  # the tracer's notes on shapes read as Python ints: checked per batch size
                     warnings.simplefilter("ignore")
                     try:
-                        graph = torch.jit.trace(_LastStep(net), args, check_trace=False)
+                        graph = torch.jit.trace(pass_(net), args, check_trace=False)
                     except RuntimeError:
                         graph = None
-                trace = _TRACED[net] = _Trace(graph, {})
+                traces[pass_] = _Trace(graph, {})
+            trace = traces[pass_]
             if B not in trace.exact:
-                want = _LastStep.run(net, *args)
+                want = pass_.run(net, *args)
                 try:
                     trace.exact[B] = trace.graph is not None and torch.equal(trace.graph(*args), want)
                 except RuntimeError:  # a shape the trace fixed
                     trace.exact[B] = False
                 return want
-    return trace.graph(*args) if trace.exact[B] else _LastStep.run(net, *args)
+    return trace.graph(*args) if trace.exact[B] else pass_.run(net, *args)
+
+
+def last_step_logits(net: DecisionTransformer, rtg: torch.Tensor, actions: torch.Tensor, timesteps: torch.Tensor,
+                     states: torch.Tensor) -> torch.Tensor:
+    """``net(rtg, None, actions, timesteps, inference=True, states=states, last_step_only=True)``: (b, 1, heads);
+    for a serving copy (:func:`serving_model`) at the full context (every step of an episode past its
+    first ``context_len``), through its traced graph (:func:`_through_trace`)."""
+    args = (rtg, actions, timesteps, states)
+    if states.shape[1] != net.cfg.context_len or net not in _SERVING_COPIES:
+        return _LastStep.run(net, *args)
+    return _through_trace(net, _LastStep, args)
+
+
+def encode_frames(net: DecisionTransformer, frames: torch.Tensor) -> torch.Tensor:
+    """``net.encode_states(frames)`` for one new frame per row, (b, 1, 3, 72, 128) uint8 -> (b, 1, C);
+    for a serving copy, through its traced graph (:func:`_through_trace`)."""
+    if frames.shape[1] != 1 or net not in _SERVING_COPIES:
+        return _Encode.run(net, frames)
+    return _through_trace(net, _Encode, (frames,))
 
 
 def _rows_by_length(lengths: Sequence[int]) -> dict[int, list[int]]:
@@ -342,7 +372,7 @@ def act_together(players: Sequence[DecisionTransformerPolicy], obs: np.ndarray, 
     net = serving_model(model, bf16)
     # (b, C), in the dtype the forward pass over whole frames makes (bf16 in the serving copy), so a session
     # step and a /v1/act on the same context compute alike
-    embedded = net.encode_states(torch.from_numpy(np.ascontiguousarray(obs))[:, None])[:, 0]
+    embedded = encode_frames(net, torch.from_numpy(np.ascontiguousarray(obs))[:, None])[:, 0]
     for p, e in zip(players, embedded):
         p._push(0, e)
     out = np.zeros((len(players), 4), np.int64)

@@ -141,12 +141,13 @@ def test_the_serving_copy_computes_what_bf16_autocast_computes_bit_for_bit(varia
 
 
 @pytest.mark.parametrize("variant,pe", [("baseline", "standard"), ("msat", "none"), ("mat", "action-fourier"), ("grouped", "standard")])
-def test_at_the_full_context_the_serving_copy_runs_a_traced_graph_that_gives_the_eager_logits(variant, pe):
-    """training.dt_player.last_step_logits traces the serving copy's pass once at the full context
-    (the graph runs without the GIL) and checks it against the eager pass at each new batch size,
-    on that call's input only; here it must give the eager logits on other inputs of those sizes
-    too. Shorter contexts and a model that is not a frozen serving copy run eagerly."""
-    from training.dt_player import _TRACED, last_step_logits, serving_model
+def test_the_serving_copy_runs_traced_graphs_that_give_the_eager_answers(variant, pe):
+    """training.dt_player traces the serving copy's one-frame CNN pass and its transformer pass at the
+    full context once (the graphs run without the GIL), and checks each against the eager pass at
+    each new batch size, on that call's input only; here they must give the eager answers on other
+    inputs of those sizes too. Shorter contexts, several frames a row, and a model that is not a
+    frozen serving copy run eagerly."""
+    from training.dt_player import _TRACED, _Encode, _LastStep, encode_frames, last_step_logits, serving_model
 
     model = _model(variant, pe)  # context_len 6
     twin = serving_model(model, True)
@@ -156,19 +157,25 @@ def test_at_the_full_context_the_serving_copy_runs_a_traced_graph_that_gives_the
             states = twin.encode_states(obs)
             want = twin(rtg, None, actions, t, inference=True, states=states, last_step_only=True)
             got = last_step_logits(twin, rtg, actions, t, states)
+            frame = obs[:, -1:]
+            assert torch.equal(encode_frames(twin, frame), twin.encode_states(frame))
         assert got.shape == (B, 1, sum(model.heads.sizes)) and torch.equal(got, want)
-    trace = _TRACED[twin]
-    assert isinstance(trace.graph, torch.jit.ScriptModule) and trace.exact == {1: True, 3: True}
+    traces = _TRACED[twin]
+    assert sorted(traces, key=lambda c: c.__name__) == [_Encode, _LastStep]
+    for trace in traces.values():
+        assert isinstance(trace.graph, torch.jit.ScriptModule) and trace.exact == {1: True, 3: True}
     rtg, obs, actions, t = _batch(2, 4, seed=15)
     with torch.inference_mode():
         states = twin.encode_states(obs)
         assert torch.equal(last_step_logits(twin, rtg, actions, t, states),
                            twin(rtg, None, actions, t, inference=True, states=states, last_step_only=True))
+        assert torch.equal(encode_frames(twin, obs), states)
         rtg, obs, actions, t = _batch(2, 6, seed=16)
         fp32_states = model.encode_states(obs)
         assert torch.equal(last_step_logits(model, rtg, actions, t, fp32_states),
                            model(rtg, None, actions, t, inference=True, states=fp32_states, last_step_only=True))
-    assert trace.exact == {1: True, 3: True} and model not in _TRACED
+        assert torch.equal(encode_frames(model, obs[:, -1:]), model.encode_states(obs[:, -1:]))
+    assert all(trace.exact == {1: True, 3: True} for trace in traces.values()) and model not in _TRACED
 
 
 def test_weight_decay_only_on_matrices():
