@@ -6,7 +6,10 @@ hand-over): the leader waits at most ``max_wait_s`` (about 2 ms) for the other c
 last second (and not already in a running batch) to join, but never when it is the only one, then
 runs the batch and hands each caller its own result. Requests that arrive while a batch runs form
 the next one; up to ``concurrency`` batches run side by side (the server allows one per core that
-the forward pass's threads leave: two 1-thread batches on 2 cores). A caller that goes away
+the forward pass's threads leave: two 1-thread batches on 2 cores), and the active clients are
+split evenly over them: a batch takes at most ``ceil(active clients / concurrency)`` requests, so
+8 clients stepping together make two batches of 4 on two cores, not one of 8 on one core while the
+other idles (the serving passes run outside the GIL: ``training.dt_player``). A caller that goes away
 (its client disconnected) does not disturb the batch: results go to whoever is still waiting, and
 one failing item fails only its caller when ``run_batch`` returns an exception in its place.
 """
@@ -61,8 +64,8 @@ class MicroBatcher:
                 self._cond.wait()
             if not pending.done:  # the head of the queue while a batch may start: lead the next batch
                 self._running += 1
-                self._gather()
-                batch = self._queue[: self.max_batch]
+                share = self._gather()
+                batch = self._queue[:share]
                 del self._queue[: len(batch)]
                 for p in batch:
                     p.taken = True
@@ -73,18 +76,21 @@ class MicroBatcher:
             raise pending.result
         return pending.result
 
-    def _gather(self) -> None:
-        """Wait (lock held) until every recently active client has a request queued, or max_wait_s."""
+    def _gather(self) -> int:
+        """Wait (lock held) until this batch's share of the recently active clients have a request
+        queued, or max_wait_s; -> the share: how many requests the batch takes."""
         now = self.clock()
         for client, seen in list(self._seen.items()):
             if now - seen > ACTIVE_WINDOW_S:
                 del self._seen[client]
+        share = max(1, min(self.max_batch, -(-len(self._seen) // self.concurrency)))  # ceil(active / concurrency)
         deadline = now + self.max_wait_s
-        while len({p.client for p in self._queue}) < min(len(self._seen.keys() - self._busy), self.max_batch):
+        while len({p.client for p in self._queue}) < min(len(self._seen.keys() - self._busy), share):
             left = deadline - self.clock()
             if left <= 0:
                 break
             self._cond.wait(left)
+        return share
 
     def _run(self, batch: list[_Pending]) -> None:
         try:

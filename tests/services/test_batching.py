@@ -5,6 +5,7 @@ store, catalog and a trained tiny Decision Transformer; the disconnect through t
 from __future__ import annotations
 
 import contextlib
+import os
 
 import socket
 import threading
@@ -81,6 +82,37 @@ def test_batched_and_unbatched_steps_choose_the_same_actions(home, tmp_path, pol
     assert len(np.unique(played[True].reshape(-1, 4), axis=0)) > 1, "the sessions play more than one action"
 
 
+def test_clients_stepping_together_split_evenly_over_the_batches_that_may_run_at_once():
+    """With room for two batches side by side, four clients stepping together make two batches of
+    two that run at the same time (each batch waits at a barrier for the other, so one batch of
+    four, or two batches one after the other, would fail here), not one batch of four on one core."""
+    sizes, barrier, together = [], threading.Barrier(2, timeout=20), threading.Event()
+
+    def run(items):
+        sizes.append(len(items))
+        if together.is_set():
+            barrier.wait()
+        return [i.upper() for i in items]
+
+    batcher = MicroBatcher(run, max_wait_s=0.0, concurrency=2)
+    for k in range(4):  # each client seen once (active), alone
+        assert batcher.submit("a", client=k) == "A"
+    assert sizes == [1, 1, 1, 1]
+    together.set()
+    batcher.max_wait_s = 10.0  # long: only the share, not the clock, may close a batch
+    answers = [None] * 4
+
+    def step(k):
+        answers[k] = batcher.submit("bc"[k % 2], client=k)
+
+    threads = [threading.Thread(target=step, args=(k,)) for k in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(timeout=30)
+    assert answers == ["B", "C", "B", "C"] and sizes[4:] == [2, 2] and batcher.largest == 2
+
+
 def test_a_failing_request_fails_only_itself_and_the_batcher_goes_on():
     def run(items):
         if "boom" in items:
@@ -98,7 +130,9 @@ def test_a_failing_request_fails_only_itself_and_the_batcher_goes_on():
 
 @pytest.fixture(scope="module")
 def server(home, tmp_path_factory, policy_registry):
-    srv = Server(home, policy_registry, batch_wait_ms=1000).start()  # the longest wait (settings' bound), so the steps below share a batch
+    # the longest wait (settings' bound), so the steps below share a batch; and one batch at a time (torch threads
+    # on every core leave none for a second batch), or three active clients would split over two batches of 1-2
+    srv = Server(home, policy_registry, batch_wait_ms=1000, torch_threads=os.cpu_count()).start()
     yield srv
     srv.kill()
 
