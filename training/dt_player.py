@@ -18,9 +18,9 @@ The server steps many one-environment players of one model together (:func:`act_
 concurrent sessions in one CNN pass and one transformer pass per context length) and answers
 several stateless contexts at once (:func:`act_on_contexts`); each player or request still
 chooses with its own generator, so an action does not depend on what it was batched with.
-``bf16=True`` runs them in a bf16 copy of the model that computes what bf16 autocast would, without
-its per-op cost (:func:`serving_model`); its one-frame CNN pass and, at the full context, its
-transformer pass run as traced graphs (:func:`encode_frames`, :func:`last_step_logits`), which
+They run in a frozen copy of the model (:func:`serving_model`; with ``bf16=True`` one that computes
+what bf16 autocast would, without its per-op cost); its one-frame CNN pass and, at the full context,
+its transformer pass run as traced graphs (:func:`encode_frames`, :func:`last_step_logits`), which
 release the GIL, so batches run side by side on the cores;
 evaluation keeps :meth:`DecisionTransformerPolicy.act` in fp32, so recorded results stand.
 """
@@ -134,34 +134,37 @@ def act_on_contexts(model: DecisionTransformer, contexts: Sequence[Context], *, 
     return out
 
 
-_SERVING: "weakref.WeakKeyDictionary[DecisionTransformer, DecisionTransformer]" = weakref.WeakKeyDictionary()
+_SERVING: "weakref.WeakKeyDictionary[DecisionTransformer, dict[bool, DecisionTransformer]]" = weakref.WeakKeyDictionary()
 _SERVING_LOCK = threading.Lock()  # the server runs batches of one model side by side
 _SERVING_COPIES: "weakref.WeakSet[DecisionTransformer]" = weakref.WeakSet()  # frozen: their weights never change
 
 
 def serving_model(model: DecisionTransformer, bf16: bool) -> DecisionTransformer:
-    """The model as the server runs it: itself in fp32; for bf16, a copy (made once per model) that
-    computes what the model computes under bf16 autocast, without autocast: its Linear and Conv
-    weights are bf16 (cast once: casting them per step cost ~1 ms of a 5 ms cpu-preset step), each
-    Linear casts its input to bf16 as autocast would (:class:`_Bf16Linear`, weights prepacked for
-    oneDNN where this torch has that), LayerNorms and embeddings stay fp32, and conv1 has the
-    frames' 1/255 folded in once. Same logits as the autocast pass, bit for bit (tested), ~15% less
-    time per cpu-preset step (no autocast dispatch, no per-call weight reorder)."""
-    if not bf16:
-        return model
+    """The model as the server runs it: a frozen copy (made once per model and precision) whose
+    passes are traced (:func:`_through_trace`), with conv1's frames' 1/255 folded in once.
+
+    In fp32 it computes exactly what the model computes. For bf16 it computes what the model
+    computes under bf16 autocast, without autocast: its Linear and Conv weights are bf16 (cast
+    once: casting them per step cost ~1 ms of a 5 ms cpu-preset step), each Linear casts its input
+    to bf16 as autocast would (:class:`_Bf16Linear`, weights prepacked for oneDNN where this torch
+    has that), LayerNorms and embeddings stay fp32. Same logits as the autocast pass, bit for bit
+    (tested), ~15% less time per cpu-preset step (no autocast dispatch, no per-call weight reorder)."""
     with _SERVING_LOCK:
-        if model not in _SERVING:
+        copies = _SERVING.setdefault(model, {})
+        if bf16 not in copies:
             twin = copy.deepcopy(model).eval()
-            for module in twin.modules():
-                if isinstance(module, torch.nn.Conv2d):
-                    module.to(torch.bfloat16)
-                for name, child in module.named_children():
-                    if isinstance(child, torch.nn.Linear):
-                        setattr(module, name, _Bf16Linear(child))
+            if bf16:
+                for module in twin.modules():
+                    if isinstance(module, torch.nn.Conv2d):
+                        module.to(torch.bfloat16)
+                    for name, child in module.named_children():
+                        if isinstance(child, torch.nn.Linear):
+                            setattr(module, name, _Bf16Linear(child))
+            twin.requires_grad_(False)
             twin.freeze_first_conv()
-            _SERVING[model] = twin
+            copies[bf16] = twin
             _SERVING_COPIES.add(twin)
-        return _SERVING[model]
+        return copies[bf16]
 
 
 class _Bf16Linear(torch.nn.Module):

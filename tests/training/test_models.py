@@ -123,8 +123,8 @@ def test_the_serving_copy_computes_what_bf16_autocast_computes_bit_for_bit(varia
     for module in cast.modules():
         if isinstance(module, (torch.nn.Linear, torch.nn.Conv2d)):
             module.to(torch.bfloat16)
-    twin = serving_model(model, True)
-    assert serving_model(model, True) is twin and serving_model(model, False) is model
+    twin, fp32_twin = serving_model(model, True), serving_model(model, False)
+    assert serving_model(model, True) is twin and serving_model(model, False) is fp32_twin and fp32_twin is not model
     for B, K in [(1, 6), (3, 2), (5, 1)]:
         rtg, obs, actions, t = _batch(B, K, seed=B)
         with torch.inference_mode():
@@ -134,6 +134,7 @@ def test_the_serving_copy_computes_what_bf16_autocast_computes_bit_for_bit(varia
             states = twin.encode_states(obs)
             got = twin(rtg, None, actions, t, inference=True, states=states, last_step_only=True)
             fp32 = model(rtg, obs, actions, t, inference=True, last_step_only=True)
+            assert torch.equal(fp32_twin(rtg, obs, actions, t, inference=True, last_step_only=True), fp32)  # fp32: exactly the model
         assert states.dtype == got.dtype == torch.bfloat16
         assert torch.equal(states, want_states) and torch.equal(got, want)
         torch.testing.assert_close(got.float(), fp32, rtol=0.05, atol=0.05)
@@ -141,7 +142,8 @@ def test_the_serving_copy_computes_what_bf16_autocast_computes_bit_for_bit(varia
 
 
 @pytest.mark.parametrize("variant,pe", [("baseline", "standard"), ("msat", "none"), ("mat", "action-fourier"), ("grouped", "standard")])
-def test_the_serving_copy_runs_traced_graphs_that_give_the_eager_answers(variant, pe):
+@pytest.mark.parametrize("bf16", [True, False])
+def test_the_serving_copy_runs_traced_graphs_that_give_the_eager_answers(variant, pe, bf16):
     """training.dt_player traces the serving copy's one-frame CNN pass and its transformer pass at the
     full context once (the graphs run without the GIL), and checks each against the eager pass at
     each new batch size, on that call's input only; here they must give the eager answers on other
@@ -150,7 +152,7 @@ def test_the_serving_copy_runs_traced_graphs_that_give_the_eager_answers(variant
     from training.dt_player import _TRACED, _Encode, _LastStep, encode_frames, last_step_logits, serving_model
 
     model = _model(variant, pe)  # context_len 6
-    twin = serving_model(model, True)
+    twin = serving_model(model, bf16)
     for B, seed in [(1, 11), (3, 12), (1, 13), (3, 14)]:
         rtg, obs, actions, t = _batch(B, 6, seed=seed)
         with torch.inference_mode():
