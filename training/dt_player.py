@@ -34,7 +34,7 @@ import warnings
 import weakref
 from collections import deque
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -200,34 +200,25 @@ def _packed_weight(weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Ten
     return packed if same else None
 
 
-class _LastStep(torch.nn.Module):
-    """A serving pass as a module, for the tracer: the last step's logits of a context given as state embeddings."""
+def _last_step(net: DecisionTransformer, rtg, actions, timesteps, states) -> torch.Tensor:
+    """A serving pass: the last step's logits of a context given as state embeddings."""
+    return net(rtg, None, actions, timesteps, inference=True, states=states, last_step_only=True)
 
-    def __init__(self, net: DecisionTransformer):
+
+def _encode(net: DecisionTransformer, frames) -> torch.Tensor:
+    """A serving pass: frames (b, 1, 3, 72, 128) uint8 -> state embeddings (b, 1, C)."""
+    return net.encode_states(frames)
+
+
+class _Pass(torch.nn.Module):
+    """A serving pass of ``net`` as a module, for the tracer."""
+
+    def __init__(self, net: DecisionTransformer, run):
         super().__init__()
-        self.net = net
+        self.net, self.run = net, run
 
-    def forward(self, rtg: torch.Tensor, actions: torch.Tensor, timesteps: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
-        return self.run(self.net, rtg, actions, timesteps, states)
-
-    @staticmethod
-    def run(net: DecisionTransformer, rtg, actions, timesteps, states) -> torch.Tensor:
-        return net(rtg, None, actions, timesteps, inference=True, states=states, last_step_only=True)
-
-
-class _Encode(torch.nn.Module):
-    """A serving pass as a module, for the tracer: frames (b, 1, 3, 72, 128) uint8 -> state embeddings (b, 1, C)."""
-
-    def __init__(self, net: DecisionTransformer):
-        super().__init__()
-        self.net = net
-
-    def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        return self.run(self.net, frames)
-
-    @staticmethod
-    def run(net: DecisionTransformer, frames) -> torch.Tensor:
-        return net.encode_states(frames)
+    def forward(self, *args: torch.Tensor) -> torch.Tensor:
+        return self.run(self.net, *args)
 
 
 @dataclasses.dataclass
@@ -236,11 +227,11 @@ class _Trace:
     exact: dict[int, bool]  # batch size -> whether the graph gave exactly the eager answer at it
 
 
-_TRACED: "weakref.WeakKeyDictionary[DecisionTransformer, dict[type, _Trace]]" = weakref.WeakKeyDictionary()
+_TRACED: "weakref.WeakKeyDictionary[DecisionTransformer, dict[Callable, _Trace]]" = weakref.WeakKeyDictionary()
 
 
-def _through_trace(net: DecisionTransformer, pass_: type, args: tuple) -> torch.Tensor:
-    """``pass_.run(net, *args)`` for a serving copy, through a graph of the pass traced once (per copy
+def _through_trace(net: DecisionTransformer, pass_: Callable, args: tuple) -> torch.Tensor:
+    """``pass_(net, *args)`` for a serving copy, through a graph of the pass traced once (per copy
     and pass), at each batch size only once it has given exactly the eager answer there.
 
     A traced graph runs its ops without holding the GIL, so two batches run side by side on two
@@ -260,19 +251,19 @@ def _through_trace(net: DecisionTransformer, pass_: type, args: tuple) -> torch.
                 with warnings.catch_warnings():  # the tracer's notes on shapes read as Python ints: checked per batch size
                     warnings.simplefilter("ignore")
                     try:
-                        graph = torch.jit.trace(pass_(net), args, check_trace=False)
+                        graph = torch.jit.trace(_Pass(net, pass_), args, check_trace=False)
                     except RuntimeError:
                         graph = None
                 traces[pass_] = _Trace(graph, {})
             trace = traces[pass_]
             if B not in trace.exact:
-                want = pass_.run(net, *args)
+                want = pass_(net, *args)
                 try:
                     trace.exact[B] = trace.graph is not None and torch.equal(trace.graph(*args), want)
                 except RuntimeError:  # a shape the trace fixed
                     trace.exact[B] = False
                 return want
-    return trace.graph(*args) if trace.exact[B] else pass_.run(net, *args)
+    return trace.graph(*args) if trace.exact[B] else pass_(net, *args)
 
 
 def last_step_logits(net: DecisionTransformer, rtg: torch.Tensor, actions: torch.Tensor, timesteps: torch.Tensor,
@@ -282,16 +273,16 @@ def last_step_logits(net: DecisionTransformer, rtg: torch.Tensor, actions: torch
     first ``context_len``), through its traced graph (:func:`_through_trace`)."""
     args = (rtg, actions, timesteps, states)
     if states.shape[1] != net.cfg.context_len or net not in _SERVING_COPIES:
-        return _LastStep.run(net, *args)
-    return _through_trace(net, _LastStep, args)
+        return _last_step(net, *args)
+    return _through_trace(net, _last_step, args)
 
 
 def encode_frames(net: DecisionTransformer, frames: torch.Tensor) -> torch.Tensor:
     """``net.encode_states(frames)`` for one new frame per row, (b, 1, 3, 72, 128) uint8 -> (b, 1, C);
     for a serving copy, through its traced graph (:func:`_through_trace`)."""
     if frames.shape[1] != 1 or net not in _SERVING_COPIES:
-        return _Encode.run(net, frames)
-    return _through_trace(net, _Encode, (frames,))
+        return _encode(net, frames)
+    return _through_trace(net, _encode, (frames,))
 
 
 def _rows_by_length(lengths: Sequence[int]) -> dict[int, list[int]]:
