@@ -3,8 +3,10 @@
 :class:`MicroBatcher` runs ``run_batch(items) -> results`` for whatever callers are waiting. The
 calling threads elect a leader among themselves (no thread of its own, so a lone request pays no
 hand-over): the leader waits at most ``max_wait_s`` (about 2 ms) for the other clients seen in the
-last second (and not already in a running batch) to join, but never when it is the only one, then
-runs the batch and hands each caller its own result. Requests that arrive while a batch runs form
+last second to join, but never when it is the only one, then runs the batch and hands each caller
+its own result. It does not wait for a client that is in a running batch, nor for one answered
+after the leader's own request came: that client had its step of this round, and waiting for its
+next one would cost every round the whole wait and keep the clients staggered by it. Requests that arrive while a batch runs form
 the next one; up to ``concurrency`` batches run side by side (the server allows one per core that
 the forward pass's threads leave: two 1-thread batches on 2 cores), and the active clients are
 split evenly over them: a batch takes at most ``ceil(active clients / concurrency)`` requests, so
@@ -64,7 +66,7 @@ class MicroBatcher:
                 self._cond.wait()
             if not pending.done:  # the head of the queue while a batch may start: lead the next batch
                 self._running += 1
-                share = self._gather()
+                share = self._gather(since=now)
                 batch = self._queue[:share]
                 del self._queue[: len(batch)]
                 for p in batch:
@@ -76,21 +78,22 @@ class MicroBatcher:
             raise pending.result
         return pending.result
 
-    def _gather(self) -> int:
+    def _gather(self, since: float) -> int:
         """Wait (lock held) until this batch's share of the recently active clients have a request
-        queued, or max_wait_s; -> the share: how many requests the batch takes."""
+        queued, or max_wait_s; -> the share: how many requests the batch takes. Expected are the
+        clients queued and those idle since before ``since`` (the leader's own request)."""
         now = self.clock()
         for client, seen in list(self._seen.items()):
             if now - seen > ACTIVE_WINDOW_S:
                 del self._seen[client]
         share = max(1, min(self.max_batch, -(-len(self._seen) // self.concurrency)))  # ceil(active / concurrency)
         deadline = now + self.max_wait_s
-        while len({p.client for p in self._queue}) < min(len(self._seen.keys() - self._busy), share):
-            left = deadline - self.clock()
-            if left <= 0:
-                break
+        while True:
+            queued = {p.client for p in self._queue}
+            expected = queued | {c for c, seen in self._seen.items() if seen <= since and c not in self._busy}
+            if len(queued) >= min(len(expected), share) or (left := deadline - self.clock()) <= 0:
+                return share
             self._cond.wait(left)
-        return share
 
     def _run(self, batch: list[_Pending]) -> None:
         try:

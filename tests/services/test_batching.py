@@ -113,6 +113,34 @@ def test_clients_stepping_together_split_evenly_over_the_batches_that_may_run_at
     assert answers == ["B", "C", "B", "C"] and sizes[4:] == [2, 2] and batcher.largest == 2
 
 
+def test_a_leader_does_not_wait_for_a_client_answered_after_its_request_came():
+    """Client a is answered while b's request waits behind a's batch: a had its step of this round,
+    so b's batch starts at once instead of waiting the whole (here 60 s) wait for a's next step."""
+    release, started, sizes = threading.Event(), threading.Event(), []
+
+    def run(items):
+        sizes.append(len(items))
+        if items == ["a"]:
+            started.set()
+            assert release.wait(20)
+        return [i.upper() for i in items]
+
+    batcher = MicroBatcher(run, max_wait_s=60.0)
+    answers = {}
+    a = threading.Thread(target=lambda: answers.update(a=batcher.submit("a", client="a")))
+    a.start()  # the only client seen: its batch starts at once
+    assert started.wait(20)
+    b = threading.Thread(target=lambda: answers.update(b=batcher.submit("b", client="b")))
+    b.start()
+    while batcher.waiting < 1:  # b's request is queued behind a's running batch
+        time.sleep(0.01)
+    release.set()
+    a.join(20)
+    b.join(20)
+    assert not b.is_alive(), "b's batch waited for a, answered after b's request came"
+    assert answers == {"a": "A", "b": "B"} and sizes == [1, 1]
+
+
 def test_a_failing_request_fails_only_itself_and_the_batcher_goes_on():
     def run(items):
         if "boom" in items:
@@ -166,11 +194,10 @@ def test_a_client_that_disconnects_mid_batch_does_not_fail_the_others(server):
             for th in threads:
                 th.join()
 
-        # Whether the leaving step's leader expects the other two depends on when they were last
-        # answered (a client counts as active for 1 s after its answer), which a first round of
-        # three concurrent steps staggers by up to the 1 s wait, and a loaded machine can stretch
-        # past it. So the round is repeated until the three steps did share one forward pass (seen
-        # in the batch counters); every round checks that the disconnect failed no one.
+        # The leaving step's leader expects the other two if they were answered in the last second (a
+        # client counts as active for 1 s after its answer), which a loaded machine can stretch past.
+        # So the round is repeated until the three steps did share one forward pass (seen in the
+        # batch counters); every round checks that the disconnect failed no one.
         shared = False
         for attempt in range(5):
             together(ids)  # a step of each, at once: the batcher now expects all three clients again
