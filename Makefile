@@ -19,8 +19,11 @@ $(BIN)/.installed: pyproject.toml $(CONSTRAINTS)
 
 install: $(BIN)/.installed
 
+# test files run in TEST_WORKERS processes, each on its own cores (tests/conftest.py): 1 runs them in this one
+TEST_WORKERS ?= 2
+
 test: install
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(if $(filter-out 1,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadfile)
 
 EXPERT ?= deadly-corridor-appo
 

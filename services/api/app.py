@@ -6,7 +6,6 @@ per resource."""
 import contextlib
 import html
 import logging
-import os
 import signal
 import sys
 import time
@@ -29,6 +28,7 @@ from services.api.schemas import EvaluationRequest
 from services.catalog import Catalog
 from services.errors import Busy, ServiceError
 from services.jobs import JobManager
+from services.limits import machine_cores
 from services.schedules import Scheduler
 from services.sessions import Sessions
 from services.settings import Settings
@@ -306,7 +306,7 @@ def create_app(settings: Settings) -> FastAPI:
                         max_sessions_per_token=settings.max_sessions_per_token, bf16=native_cpu_bf16()[0],
                         batch_wait_s=settings.batch_wait_ms / 1000,
                         # batches at once: as many as the cores hold at the threads each forward pass uses
-                        batch_concurrency=max(1, (os.cpu_count() or 1) // (settings.torch_threads or os.cpu_count() or 1)))
+                        batch_concurrency=max(1, machine_cores() // (settings.torch_threads or machine_cores())))
 
     def fire(schedule: dict, slot: float):
         spec = schedule["spec"]

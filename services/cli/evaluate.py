@@ -4,7 +4,6 @@ environment, optionally keeping the first episodes as videos."""
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -12,6 +11,7 @@ import typer
 
 from services.cli.options import EvalEnvs, EvalSeed, Episodes, Greedy, Registry, TargetRtg, fail
 from services.errors import message
+from services.limits import machine_cores
 
 app = typer.Typer()
 
@@ -41,7 +41,7 @@ def eval_cmd(
         source, extra = resolve(model, seed=seed, greedy=greedy, target_rtg=target_rtg, registry=registry)
         from workers.evaluation import evaluate_parallel  # lazy: torch and ViZDoom, once the model is known
 
-        result = evaluate_parallel(source, episodes, seed=seed, workers=min(workers, os.cpu_count() or 1), num_envs=envs,
+        result = evaluate_parallel(source, episodes, seed=seed, workers=min(workers, machine_cores()), num_envs=envs,
                                    record=record)
     except (ValueError, KeyError) as exc:
         fail(message(exc) + " (a model is a training run directory, 'random' or an exported policy name)", 2)

@@ -5,8 +5,6 @@ store, catalog and a trained tiny Decision Transformer; the disconnect through t
 from __future__ import annotations
 
 import contextlib
-import os
-
 import socket
 import threading
 import time
@@ -16,6 +14,7 @@ import pytest
 
 from harness import READ, Server
 from services.batching import MicroBatcher
+from services.limits import machine_cores
 
 STEPS = 14  # past the tiny model's context of 8: the window slides
 SESSIONS = [dict(greedy=True, seed=0, target_rtg=4.0), dict(greedy=False, seed=1, target_rtg=4.0),
@@ -160,7 +159,7 @@ def test_a_failing_request_fails_only_itself_and_the_batcher_goes_on():
 def server(home, tmp_path_factory, policy_registry):
     # the longest wait (settings' bound), so the steps below share a batch; and one batch at a time (torch threads
     # on every core leave none for a second batch), or three active clients would split over two batches of 1-2
-    srv = Server(home, policy_registry, batch_wait_ms=1000, torch_threads=os.cpu_count()).start()
+    srv = Server(home, policy_registry, batch_wait_ms=1000, torch_threads=machine_cores()).start()
     yield srv
     srv.kill()
 
