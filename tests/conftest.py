@@ -7,7 +7,8 @@ import os
 # `make test` runs the suite in TEST_WORKERS pytest-xdist processes (one test file each at a time). Each
 # takes its own share of the cores, before torch is imported, so its torch (one OpenMP thread per core
 # it has) and the processes it starts (servers, trainings, Ray nodes inherit it) never run two threads
-# on one core: two 2-thread torch jobs on 2 cores run 10-20x slower (tests/README: the figures).
+# on one core: two 2-thread torch jobs on 2 cores run 10-20x slower. Measured on 2 cores: the suite in one
+# process 740 s; in two unpinned 623 s; in two pinned 488 s.
 _WORKER, _WORKERS = os.environ.get("PYTEST_XDIST_WORKER", ""), int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
 if _WORKER.startswith("gw") and hasattr(os, "sched_setaffinity") and 1 < _WORKERS <= len(os.sched_getaffinity(0)):
     os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[int(_WORKER[2:]) % _WORKERS::_WORKERS])
