@@ -4,16 +4,17 @@
 calling threads elect a leader among themselves (no thread of its own, so a lone request pays no
 hand-over): the leader waits at most ``max_wait_s`` (about 2 ms) for the other clients seen in the
 last second to join, but never when it is the only one, then runs the batch and hands each caller
-its own result. It does not wait for a client that is in a running batch, nor for one answered
-after the leader's own request came: that client had its step of this round, and waiting for its
-next one would cost every round the whole wait and keep the clients staggered by it. Requests
-that arrive while a batch runs form the next one; up to ``concurrency`` batches run side by side (the server allows one per core that
-the forward pass's threads leave: two 1-thread batches on 2 cores), and the active clients are
-split evenly over them: a batch takes at most ``ceil(active clients / concurrency)`` requests, so
-8 clients stepping together make two batches of 4 on two cores, not one of 8 on one core while the
-other idles (the serving passes run outside the GIL: ``training.dt_player``). A caller that goes away
-(its client disconnected) does not disturb the batch: results go to whoever is still waiting, and
-one failing item fails only its caller when ``run_batch`` returns an exception in its place.
+its own result. It does not wait for a client that is in a running batch, nor for one answered after
+the leader's own request came: that client had its step of this round, and waiting for its next one
+would cost every round the whole wait and keep the clients staggered by it. Requests that arrive
+while a batch runs form the next one; up to ``concurrency`` batches run side by side (the server
+allows one per core that the forward pass's threads leave: two 1-thread batches on 2 cores), and the
+active clients are split evenly over them: a batch takes at most ``ceil(active clients /
+concurrency)`` requests, so 8 clients stepping together make two batches of 4 on two cores, not one
+of 8 on one core while the other idles (the serving passes run outside the GIL:
+``training.dt_player``). A caller that goes away (its client disconnected) does not disturb the
+batch: results go to whoever is still waiting, and one failing item fails only its caller when
+``run_batch`` returns an exception in its place.
 """
 
 from __future__ import annotations
