@@ -24,8 +24,22 @@ EVAL_ENVS_PER_WORKER = 8  # engines per evaluation process (the server's choice,
 RETRY_AFTER_S = 5  # what a 429 suggests
 
 
+def usable_cpus() -> list[int]:
+    """The CPUs this process may run on (its affinity, as under taskset or a container's cpuset)."""
+    return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
+
+
 def machine_cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return len(usable_cpus())
+
+
+def inference_slots(torch_threads: int | None) -> list[frozenset[int]]:
+    """The cores of each forward pass the server may run at once (``services.batching``): as many
+    passes as this process's cores hold at ``torch_threads`` threads each (None: one pass on all),
+    each on cores of its own."""
+    cores = usable_cpus()
+    per = min(torch_threads or len(cores), len(cores))
+    return [frozenset(cores[k * per:(k + 1) * per]) for k in range(len(cores) // per)]
 
 
 def machine_memory_mb() -> int:

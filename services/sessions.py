@@ -26,7 +26,7 @@ import threading
 import time
 import uuid
 import weakref
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -100,8 +100,10 @@ def decode_frame(data: bytes) -> np.ndarray:
 
 class Sessions:
     def __init__(self, catalog: Catalog, store: Store, *, ttl_s: float, max_sessions: int, max_sessions_per_token: int | None = None,
-                 clock: Callable[[], float] = time.time, bf16: bool = False, batch_wait_s: float = 0.002, batch_concurrency: int = 1):
-        self.bf16, self.batch_wait_s, self.batch_concurrency = bf16, batch_wait_s, batch_concurrency
+                 clock: Callable[[], float] = time.time, bf16: bool = False, batch_wait_s: float = 0.002,
+                 batch_slots: Sequence[frozenset[int]] | None = None):
+        # batch_slots: the cores of each batch that may run at once (services.limits.inference_slots); None: one, anywhere
+        self.bf16, self.batch_wait_s, self.batch_slots = bf16, batch_wait_s, batch_slots
         self._batchers: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # (model, kind) -> MicroBatcher
         self._batchers_lock = threading.Lock()
         self.catalog = catalog
@@ -182,7 +184,8 @@ class Sessions:
             per_model = self._batchers.setdefault(model, {})
             if kind not in per_model:
                 per_model[kind] = MicroBatcher(self._run_steps if kind == "step" else _contexts_runner(model, self.bf16),
-                                               max_wait_s=self.batch_wait_s, concurrency=self.batch_concurrency)
+                                               max_wait_s=self.batch_wait_s, concurrency=len(self.batch_slots or [None]),
+                                               slot_cpus=self.batch_slots)
             return per_model[kind]
 
     def batching_counts(self) -> dict[str, int]:

@@ -28,7 +28,7 @@ from services.api.schemas import EvaluationRequest
 from services.catalog import Catalog
 from services.errors import Busy, ServiceError
 from services.jobs import JobManager
-from services.limits import machine_cores
+from services.limits import inference_slots
 from services.schedules import Scheduler
 from services.sessions import Sessions
 from services.settings import Settings
@@ -305,8 +305,7 @@ def create_app(settings: Settings) -> FastAPI:
     sessions = Sessions(catalog, store, ttl_s=settings.session_ttl_s, max_sessions=settings.max_sessions,
                         max_sessions_per_token=settings.max_sessions_per_token, bf16=native_cpu_bf16()[0],
                         batch_wait_s=settings.batch_wait_ms / 1000,
-                        # batches at once: as many as the cores hold at the threads each forward pass uses
-                        batch_concurrency=max(1, machine_cores() // (settings.torch_threads or machine_cores())))
+                        batch_slots=inference_slots(settings.torch_threads))
 
     def fire(schedule: dict, slot: float):
         spec = schedule["spec"]

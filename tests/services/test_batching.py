@@ -5,6 +5,7 @@ store, catalog and a trained tiny Decision Transformer; the disconnect through t
 from __future__ import annotations
 
 import contextlib
+import os
 import socket
 import threading
 import time
@@ -138,6 +139,24 @@ def test_a_leader_does_not_wait_for_a_client_answered_after_its_request_came():
     b.join(20)
     assert not b.is_alive(), "b's batch waited for a, answered after b's request came"
     assert answers == {"a": "A", "b": "B"} and sizes == [1, 1]
+
+
+def test_each_batch_runs_on_its_slots_cores_and_the_thread_gets_its_own_back():
+    """With a set of cores per batch slot, the leader's thread runs its batch on that slot's cores
+    (a lone client's batches always on the first slot's), and has its own cores again afterwards."""
+    cpus = sorted(os.sched_getaffinity(0))
+    slots = [frozenset(cpus[:1]), frozenset(cpus[-1:])]
+    seen = []
+
+    def run(items):
+        seen.append(os.sched_getaffinity(0))
+        return list(items)
+
+    batcher = MicroBatcher(run, max_wait_s=0.0, concurrency=2, slot_cpus=slots)
+    for k in range(3):
+        assert batcher.submit(k, client="lone") == k
+    assert seen == [set(slots[0])] * 3
+    assert os.sched_getaffinity(0) == set(cpus)
 
 
 def test_a_failing_request_fails_only_itself_and_the_batcher_goes_on():
