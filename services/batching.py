@@ -14,7 +14,9 @@ concurrency)`` requests, so 8 clients stepping together make two batches of 4 on
 of 8 on one core while the other idles (the serving passes run outside the GIL:
 ``training.dt_player``). A caller that goes away (its client disconnected) does not disturb the
 batch: results go to whoever is still waiting, and one failing item fails only its caller when
-``run_batch`` returns an exception in its place.
+``run_batch`` returns an exception in its place. Given ``slot_cpus`` (one set of cores per batch
+that may run at once), a leader runs its batch on its slot's cores, so each core keeps its weights
+cached whichever caller leads (``_pin``).
 """
 
 from __future__ import annotations
