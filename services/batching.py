@@ -15,8 +15,8 @@ of 8 on one core while the other idles (the serving passes run outside the GIL:
 ``training.dt_player``). A caller that goes away (its client disconnected) does not disturb the
 batch: results go to whoever is still waiting, and one failing item fails only its caller when
 ``run_batch`` returns an exception in its place. Given ``slot_cpus`` (one set of cores per batch
-that may run at once), a leader runs its batch on its slot's cores, so each core keeps its weights
-cached whichever caller leads (``_pin``).
+that may run at once), a leader runs its batch on its slot's core (one-core slots), so each core
+keeps its weights cached whichever caller leads (``_pin``).
 """
 
 from __future__ import annotations
@@ -131,8 +131,11 @@ class MicroBatcher:
     def _pin(self, slot: int) -> set[int] | None:
         """Move this thread onto its slot's cores for the batch -> its cores before (None: not moved).
         The weights then stay in those cores' caches from batch to batch, whichever caller leads:
-        a step whose thread changes core each time ran 13-30% slower (measured, 1-thread passes)."""
-        if self.slot_cpus is None or not hasattr(os, "sched_setaffinity"):
+        a step whose thread changes core each time ran 13-30% slower (measured, 1-thread passes).
+        Only one-core slots: a pass of several threads runs on OpenMP workers that keep the cores
+        of the thread that started them, so a leader moved between slots would stack its workers on
+        another slot's cores."""
+        if self.slot_cpus is None or len(self.slot_cpus[slot]) != 1 or not hasattr(os, "sched_setaffinity"):
             return None
         before = os.sched_getaffinity(0)  # 0: the calling thread (Linux)
         os.sched_setaffinity(0, self.slot_cpus[slot])
