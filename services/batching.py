@@ -14,9 +14,10 @@ concurrency)`` requests, so 8 clients stepping together make two batches of 4 on
 of 8 on one core while the other idles (the serving passes run outside the GIL:
 ``training.dt_player``). A caller that goes away (its client disconnected) does not disturb the
 batch: results go to whoever is still waiting, and one failing item fails only its caller when
-``run_batch`` returns an exception in its place. Given ``slot_cpus`` (one set of cores per batch
-that may run at once), a leader runs its batch on its slot's core (one-core slots), so each core
-keeps its weights cached whichever caller leads (``_pin``).
+``run_batch`` returns an exception in its place. Given the server's :class:`CoreSlots` (shared by
+all its batchers), a running batch holds one core of its own and its leader's thread runs it there,
+so each core keeps its weights cached whichever caller leads, and batches of different models never
+stack on one core while another idles.
 """
 
 from __future__ import annotations
@@ -41,16 +42,13 @@ class _Pending:
 
 class MicroBatcher:
     def __init__(self, run_batch: Callable[[Sequence[Any]], Sequence[Any]], *, max_wait_s: float = 0.002, max_batch: int = 32,
-                 concurrency: int = 1, slot_cpus: Sequence[frozenset[int]] | None = None,
-                 clock: Callable[[], float] = time.monotonic):
+                 concurrency: int = 1, slots: "CoreSlots | None" = None, clock: Callable[[], float] = time.monotonic):
         self.run_batch, self.max_wait_s, self.max_batch, self.clock = run_batch, max_wait_s, max_batch, clock
         self.concurrency = concurrency  # batches that may run at once (each in its leader's thread)
-        assert slot_cpus is None or len(slot_cpus) == concurrency, "one set of cores per batch that may run at once"
-        self.slot_cpus = slot_cpus  # batch slot -> the cores its leader's thread runs it on (None: wherever)
+        self.slots = slots  # the cores a running batch may hold (None: it runs wherever the scheduler puts it)
         self._cond = threading.Condition()
         self._queue: list[_Pending] = []
         self._running = 0
-        self._free_slots = list(range(concurrency))
         self._seen: dict[Hashable, float] = {}  # client -> when it last submitted or got its answer
         self._busy: set[Hashable] = set()  # clients whose request is in a running batch
         self.batches = 0  # batches run, and the items in them (for tests and benchmarks)
@@ -74,8 +72,6 @@ class MicroBatcher:
                 self._cond.wait()
             if not pending.done:  # the head of the queue while a batch may start: lead the next batch
                 self._running += 1
-                slot = min(self._free_slots)  # the lowest free: a lone client's batches stay on one core
-                self._free_slots.remove(slot)
                 share = self._gather(since=now)
                 batch = self._queue[:share]
                 del self._queue[: len(batch)]
@@ -83,7 +79,7 @@ class MicroBatcher:
                     p.taken = True
                     self._busy.add(p.client)
         if not pending.done:
-            self._run(batch, slot)
+            self._run(batch)
         if isinstance(pending.result, BaseException):
             raise pending.result
         return pending.result
@@ -105,16 +101,16 @@ class MicroBatcher:
                 return share
             self._cond.wait(left)
 
-    def _run(self, batch: list[_Pending], slot: int) -> None:
-        pinned = self._pin(slot)
+    def _run(self, batch: list[_Pending]) -> None:
+        slot = self.slots.hold() if self.slots is not None else None
         try:
             results = list(self.run_batch([p.item for p in batch]))
             assert len(results) == len(batch), f"run_batch returned {len(results)} results for {len(batch)} items"
         except BaseException as exc:  # a failed forward pass fails this batch's callers, never the batcher
             results = [exc] * len(batch)
         finally:
-            if pinned is not None:
-                os.sched_setaffinity(0, pinned)
+            if slot is not None:
+                self.slots.free(slot)
         with self._cond:
             now = self.clock()
             for p, r in zip(batch, results):
@@ -125,18 +121,38 @@ class MicroBatcher:
             self.items += len(batch)
             self.largest = max(self.largest, len(batch))
             self._running -= 1
-            self._free_slots.append(slot)
             self._cond.notify_all()
 
-    def _pin(self, slot: int) -> set[int] | None:
-        """Move this thread onto its slot's cores for the batch -> its cores before (None: not moved).
-        The weights then stay in those cores' caches from batch to batch, whichever caller leads:
-        a step whose thread changes core each time ran 13-30% slower (measured, 1-thread passes).
-        Only one-core slots: a pass of several threads runs on OpenMP workers that keep the cores
-        of the thread that started them, so a leader moved between slots would stack its workers on
-        another slot's cores."""
-        if self.slot_cpus is None or len(self.slot_cpus[slot]) != 1 or not hasattr(os, "sched_setaffinity"):
-            return None
-        before = os.sched_getaffinity(0)  # 0: the calling thread (Linux)
-        os.sched_setaffinity(0, self.slot_cpus[slot])
-        return before
+
+class CoreSlots:
+    """The cores a server's running batches hold, one each (``services.limits.inference_slots``),
+    shared by all its batchers. :meth:`hold` takes the lowest free slot (a lone client's batches stay
+    on one core) and moves the calling thread onto its core; :meth:`free` gives the thread its own
+    cores back. A step whose thread changes core each time ran 13-30% slower (measured, 1-thread
+    passes): the weights stay in the core's cache this way, whichever caller leads. Only one-core
+    slots move a thread: a pass of several threads runs on OpenMP workers that keep the cores of the
+    thread that started them, so a leader moved between slots would stack its workers on another
+    slot's cores. With every slot held, a batch runs wherever the scheduler puts it."""
+
+    def __init__(self, cpus: Sequence[frozenset[int]]):
+        self.cpus = list(cpus)
+        self._free = list(range(len(self.cpus)))
+        self._lock = threading.Lock()
+        self._before: dict[int, set[int]] = {}  # slot -> its holder thread's cores before
+
+    def hold(self) -> int | None:
+        with self._lock:
+            if not self._free or not hasattr(os, "sched_setaffinity"):
+                return None
+            slot = min(self._free)
+            self._free.remove(slot)
+        if len(self.cpus[slot]) == 1:
+            self._before[slot] = os.sched_getaffinity(0)  # 0: the calling thread (Linux)
+            os.sched_setaffinity(0, self.cpus[slot])
+        return slot
+
+    def free(self, slot: int) -> None:
+        if slot in self._before:
+            os.sched_setaffinity(0, self._before.pop(slot))
+        with self._lock:
+            self._free.append(slot)

@@ -31,7 +31,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from datasets.schema import OBS_SHAPE
-from services.batching import MicroBatcher
+from services.batching import CoreSlots, MicroBatcher
 from services.catalog import Catalog
 from services.errors import Gone, Invalid, NotFound
 from services.limits import admit_session
@@ -103,7 +103,8 @@ class Sessions:
                  clock: Callable[[], float] = time.time, bf16: bool = False, batch_wait_s: float = 0.002,
                  batch_slots: Sequence[frozenset[int]] | None = None):
         # batch_slots: the cores of each batch that may run at once (services.limits.inference_slots); None: one, anywhere
-        self.bf16, self.batch_wait_s, self.batch_slots = bf16, batch_wait_s, batch_slots
+        self.bf16, self.batch_wait_s = bf16, batch_wait_s
+        self.batch_slots = CoreSlots(batch_slots) if batch_slots else None
         self._batchers: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # (model, kind) -> MicroBatcher
         self._batchers_lock = threading.Lock()
         self.catalog = catalog
@@ -184,8 +185,8 @@ class Sessions:
             per_model = self._batchers.setdefault(model, {})
             if kind not in per_model:
                 per_model[kind] = MicroBatcher(self._run_steps if kind == "step" else _contexts_runner(model, self.bf16),
-                                               max_wait_s=self.batch_wait_s, concurrency=len(self.batch_slots or [None]),
-                                               slot_cpus=self.batch_slots)
+                                               max_wait_s=self.batch_wait_s, concurrency=len(self.batch_slots.cpus) if self.batch_slots else 1,
+                                               slots=self.batch_slots)
             return per_model[kind]
 
     def batching_counts(self) -> dict[str, int]:

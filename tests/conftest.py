@@ -10,6 +10,7 @@ import os
 # on one core: two 2-thread torch jobs on 2 cores run 10-20x slower. Measured on 2 cores: the suite in one
 # process 740 s; in two unpinned 623 s; in two pinned 488 s.
 _WORKER, _WORKERS = os.environ.get("PYTEST_XDIST_WORKER", ""), int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+_MACHINE_CPUS = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
 if _WORKER.startswith("gw") and hasattr(os, "sched_setaffinity") and 1 < _WORKERS <= len(os.sched_getaffinity(0)):
     os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[int(_WORKER[2:]) % _WORKERS::_WORKERS])
 
@@ -30,6 +31,12 @@ def run_cli(*args: str, check: bool = True, timeout: float = 300, **kw) -> subpr
     if check and proc.returncode != 0:
         raise AssertionError(f"corridor {' '.join(map(str, args))} exited {proc.returncode}\n{proc.stdout}\n{proc.stderr}")
     return proc
+
+
+@pytest.fixture(scope="session")
+def machine_cpus() -> list[int]:
+    """The CPUs the test run may use, as before this worker was pinned to its share of them."""
+    return list(_MACHINE_CPUS)
 
 
 @pytest.fixture(scope="session")

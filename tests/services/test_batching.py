@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from harness import READ, Server
-from services.batching import MicroBatcher
+from services.batching import CoreSlots, MicroBatcher
 from services.limits import machine_cores
 
 STEPS = 14  # past the tiny model's context of 8: the window slides
@@ -141,22 +141,34 @@ def test_a_leader_does_not_wait_for_a_client_answered_after_its_request_came():
     assert answers == {"a": "A", "b": "B"} and sizes == [1, 1]
 
 
-def test_each_batch_runs_on_its_slots_cores_and_the_thread_gets_its_own_back():
-    """With a set of cores per batch slot, the leader's thread runs its batch on that slot's cores
-    (a lone client's batches always on the first slot's), and has its own cores again afterwards."""
-    cpus = sorted(os.sched_getaffinity(0))
-    slots = [frozenset(cpus[:1]), frozenset(cpus[-1:])]
-    seen = []
+def test_batches_of_two_batchers_hold_cores_of_their_own_and_threads_get_theirs_back(machine_cpus):
+    """Two batchers (two models) share the server's core slots: a lone client's batches run on the
+    first slot's core; while one batch holds it, the other batcher's batch runs on the second core;
+    each leader's thread has its own cores again afterwards."""
+    cpus, own = machine_cpus, os.sched_getaffinity(0)  # own: this worker's share (tests/conftest.py)
+    if len(cpus) < 2:
+        pytest.fail(f"this test needs 2 usable cores, the run has {cpus}")
+    slots = CoreSlots([frozenset(cpus[:1]), frozenset(cpus[1:2])])
+    seen, release, started = {}, threading.Event(), threading.Event()
 
     def run(items):
-        seen.append(os.sched_getaffinity(0))
+        seen.setdefault(items[0], []).append(os.sched_getaffinity(0))
+        if items == ["hold"]:
+            started.set()
+            assert release.wait(20)
         return list(items)
 
-    batcher = MicroBatcher(run, max_wait_s=0.0, concurrency=2, slot_cpus=slots)
-    for k in range(3):
-        assert batcher.submit(k, client="lone") == k
-    assert seen == [set(slots[0])] * 3
-    assert os.sched_getaffinity(0) == set(cpus)
+    first, second = MicroBatcher(run, max_wait_s=0.0, slots=slots), MicroBatcher(run, max_wait_s=0.0, slots=slots)
+    for _ in range(3):
+        assert first.submit("lone", client="a") == "lone"
+    assert seen["lone"] == [{cpus[0]}] * 3 and os.sched_getaffinity(0) == own
+    holder = threading.Thread(target=first.submit, args=("hold",), kwargs={"client": "a"})
+    holder.start()
+    assert started.wait(20)
+    assert second.submit("beside", client="b") == "beside"  # the first core is held: the second
+    release.set()
+    holder.join(20)
+    assert seen["hold"] == [{cpus[0]}] and seen["beside"] == [{cpus[1]}] and os.sched_getaffinity(0) == own
 
 
 def test_a_failing_request_fails_only_itself_and_the_batcher_goes_on():
