@@ -21,11 +21,16 @@ it. Each owner may have ``max_sessions_per_token`` open, and all of them ``max_s
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
+import functools
+import math
+import struct
 import threading
 import time
 import uuid
 import weakref
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Sequence
 
 import numpy as np
@@ -55,9 +60,15 @@ class Session:
 
 
 def action_json(action) -> dict:
+    """An action's part of a step's reply (read only: replies of one action share it)."""
+    return _action_json(tuple(map(int, action)))
+
+
+@functools.lru_cache(maxsize=None)  # the action space is small (ACTION_NVEC); building it took ~12 us of a step
+def _action_json(action: tuple[int, ...]) -> dict:
     from workers.doom import BUTTONS, action_to_buttons
 
-    return {"action": dict(zip(SUB_ACTIONS, map(int, action))), "sub_actions": [int(a) for a in action],
+    return {"action": dict(zip(SUB_ACTIONS, action)), "sub_actions": list(action),
             "buttons": dict(zip(BUTTONS, action_to_buttons(action)))}
 
 
@@ -86,13 +97,13 @@ def decode_stream_step(message: bytes | None) -> tuple[np.ndarray, float]:
         raise Invalid(f"a stream step is one binary message of {STREAM_STEP_BYTES} bytes: the previous action's reward "
                       f"as a little-endian float64, then the frame ({FRAME_BYTES} bytes, uint8, "
                       f"{'x'.join(map(str, OBS_SHAPE))} CHW); got {got}")
-    reward = float(np.frombuffer(message, "<f8", count=1)[0])
-    if not np.isfinite(reward) or abs(reward) > MAX_ABS_REWARD:
+    (reward,) = struct.unpack_from("<d", message)
+    if not math.isfinite(reward) or abs(reward) > MAX_ABS_REWARD:
         raise Invalid(f"reward: must be finite and within +-{MAX_ABS_REWARD:g}, got {reward!r}", field="reward")
-    return decode_frame(message[8:]), reward
+    return decode_frame(memoryview(message)[8:]), reward
 
 
-def decode_frame(data: bytes) -> np.ndarray:
+def decode_frame(data: bytes | memoryview) -> np.ndarray:
     if len(data) != FRAME_BYTES:
         raise Invalid(f"frame: expected {FRAME_BYTES} bytes (uint8, {'x'.join(map(str, OBS_SHAPE))} CHW), got {len(data)}")
     return np.frombuffer(data, np.uint8).reshape(OBS_SHAPE).copy()  # writable, as torch wants
@@ -115,6 +126,9 @@ class Sessions:
         self.clock = clock
         self._sessions: dict[str, Session] = {}
         self._lock = threading.Lock()
+        # the threads that take the event loop's steps (a step blocks its thread while its batch runs): one per
+        # session that may be open, so no step waits for a thread; cheaper to hand over than anyio's thread pool
+        self._step_threads = ThreadPoolExecutor(max_workers=max_sessions, thread_name_prefix="session-step")
 
     def __len__(self) -> int:
         return len(self._sessions)
@@ -172,6 +186,10 @@ class Sessions:
         if steps % 50 == 1:
             self.store.touch_session(session_id, steps)
         return {"session": session_id, "step": steps - 1, **action_json(action)}
+
+    async def step_async(self, session_id: str, frame: np.ndarray, reward: float, owner: str | None = None) -> dict:
+        """:meth:`step` from the event loop, on the sessions' own step threads."""
+        return await asyncio.get_running_loop().run_in_executor(self._step_threads, self.step, session_id, frame, reward, owner)
 
     def act(self, model, context, client: str | None = None):
         """A stateless ``/v1/act`` context (``training.dt_player.Context``), batched with concurrent ones of ``model``

@@ -10,7 +10,6 @@ from typing import Annotated
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
 from pydantic import ValidationError
-from starlette.concurrency import run_in_threadpool
 
 from datasets.schema import ACTION_NVEC, OBS_SHAPE
 from services.api.deps import Caller, CatalogDep, JobId, Read, SessionsDep, SettingsDep, error_detail, errors, named_in, stream_caller
@@ -63,7 +62,7 @@ async def session_step(session_id: JobId, request: Request, sessions: SessionsDe
         frame, reward = decode_frame(_b64(step.frame, "frame")), step.reward
     else:
         raise HTTPException(415, "content-type must be application/octet-stream (raw frame) or application/json (base64 frame)")
-    return await run_in_threadpool(sessions.step, session_id, frame, reward, owner)
+    return await sessions.step_async(session_id, frame, reward, owner)
 
 
 @router.websocket("/v1/sessions/{session_id}/stream")
@@ -90,7 +89,7 @@ async def session_stream(websocket: WebSocket, session_id: str) -> None:
             return
         try:
             frame, reward = decode_stream_step(message.get("bytes"))
-            reply = await run_in_threadpool(state.sessions.step, session_id, frame, reward, owner)
+            reply = await state.sessions.step_async(session_id, frame, reward, owner)
         except ServiceError as exc:
             reply = {"status": exc.status, "detail": error_detail(exc)}
             if isinstance(exc, (NotFound, Gone)):  # the session ended meanwhile: nothing more to step
