@@ -9,7 +9,8 @@ warm-up that fills each context:
   bf16 where the CPU runs it natively, T threads), in this process;
 * a session step with 1 client (raw frames), its p50 against the in-process p50;
 * 8 concurrent clients (one session each, in processes of their own so no client GIL is measured):
-  failures, p50/p99 and total steps/s against one client's (their steps share forward passes);
+  failures, p50/p99 and total steps/s against one client's (their steps share forward passes), and
+  the ceiling that the CPU they cost per step (server and clients) allows on this machine's cores;
 * the same two over the session's WebSocket stream (one message per step, no HTTP request);
 * 1 client while a neighbour process burns one core: p50/p99 (what a shared machine does to the
   threads setting);
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import base64
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -107,10 +109,10 @@ def client_loop(url: str, context: int, seconds: float, start, transport: str = 
     frames = np.random.default_rng(seed).integers(0, 256, (64, 3, 72, 128), dtype=np.uint8)
     times, failures = [], 0
     headers = {"Authorization": f"Bearer {TOKEN}"}
-    with httpx.Client(base_url=url, headers=headers, timeout=30) as c:
+    with httpx.Client(base_url=url, headers=headers, timeout=30) as c, contextlib.ExitStack() as closing:
         sid = c.post("/v1/sessions", json={"model": "bench", "greedy": True}).raise_for_status().json()["id"]
-        ws = connect(f"{url.replace('http', 'ws', 1)}/v1/sessions/{sid}/stream", additional_headers=headers, max_size=None) \
-            if transport == "stream" else None
+        ws = closing.enter_context(connect(f"{url.replace('http', 'ws', 1)}/v1/sessions/{sid}/stream", additional_headers=headers,
+                                           max_size=None)) if transport == "stream" else None
 
         def step(i) -> bool:
             if transport == "stream":
@@ -143,8 +145,7 @@ def client_loop(url: str, context: int, seconds: float, start, transport: str = 
             i += 1
         wall = time.perf_counter() - t_start
         cpu = time.process_time() - cpu_start
-        if ws is not None:
-            ws.close()
+        closing.close()  # the stream, before its session
         c.delete(f"/v1/sessions/{sid}")
     return times, failures, wall, cpu
 
@@ -154,9 +155,10 @@ def _client_process(url, context, seconds, start, seed, transport, out) -> None:
 
 
 def clients(url: str, n: int, context: int, seconds: float, transport: str = "raw",
-            server_pid: int | None = None) -> tuple[list[float], float, int, str]:
+            server_pid: int | None = None) -> tuple[list[float], float, int, str, float]:
     """n clients at once (one: in this process; more: one process each) -> latencies, total steps/s, failures,
-    and where the CPU went: the server's and the clients' CPU ms per step while they stepped."""
+    where the CPU went (the server's and the clients' CPU ms per step while they stepped), and the
+    steps/s that this machine's cores would allow at that CPU cost per step, all of them busy with it."""
     server = psutil.Process(server_pid) if server_pid else None
     marks: list[float] = []  # the server's CPU seconds when the clients start stepping, and when they have stopped
 
@@ -180,8 +182,10 @@ def clients(url: str, n: int, context: int, seconds: float, transport: str = "ra
     server_cpu = marks[1] - marks[0]
     times = [x for r in results for x in r[0]]
     steps = max(1, len(times))
-    cpu = f"CPU ms/step: server {1e3 * server_cpu / steps:.2f}, clients {1e3 * sum(r[3] for r in results) / steps:.2f}"
-    return times, sum(len(r[0]) / r[2] for r in results), sum(r[1] for r in results), cpu
+    server_ms, client_ms = 1e3 * server_cpu / steps, 1e3 * sum(r[3] for r in results) / steps
+    cpu = f"CPU ms/step: server {server_ms:.2f}, clients {client_ms:.2f}"
+    ceiling = os.cpu_count() * 1e3 / (server_ms + client_ms)
+    return times, sum(len(r[0]) / r[2] for r in results), sum(r[1] for r in results), cpu, ceiling
 
 
 def _burn(stop) -> None:
@@ -221,25 +225,25 @@ def measure(url: str, server_pid: int, run_dir: Path, K: int, seconds: float, th
     rows = [(f"in-process step (act_together, {'bf16' if bf16 else 'fp32'}, {threads} thread(s))", lp50, lp99, len(local) / sum(local),
              1.0, "")]
     for transport, name in (("raw", "session step, raw frame"), ("stream", "session stream (WebSocket), raw frame")):
-        one, rate, fail, cpu = clients(url, 1, K, seconds, transport, server_pid)
+        one, rate, fail, cpu, _ = clients(url, 1, K, seconds, transport, server_pid)
         p50, p99 = percentiles(one)
         rows.append((f"{name}, 1 client", p50, p99, rate, p50 / lp50, f"{fail} failed; {cpu}"))
-        many, many_rate, failures, cpu = clients(url, CLIENTS, K, seconds, transport, server_pid)
+        many, many_rate, failures, cpu, ceiling = clients(url, CLIENTS, K, seconds, transport, server_pid)
         p50, p99 = percentiles(many)
         rows.append((f"{name}, {CLIENTS} clients at once", p50, p99, many_rate, p50 / lp50,
-                     f"{failures} failed; {many_rate / rate:.2f}x one client's steps/s; {cpu}"))
+                     f"{failures} failed; {many_rate / rate:.2f}x one client's steps/s (at this CPU per step the cores allow {ceiling:.0f}, {ceiling / rate:.2f}x); {cpu}"))
     stop = mp.get_context("spawn").Event()
     neighbour = mp.get_context("spawn").Process(target=_burn, args=(stop,))
     neighbour.start()
     try:
-        busy, busy_rate, busy_fail, _ = clients(url, 1, K, seconds)
+        busy, busy_rate, busy_fail, _, _ = clients(url, 1, K, seconds)
     finally:
         stop.set()
         neighbour.join()
     p50, p99 = percentiles(busy)
     rows.append(("session step, 1 client, a neighbour burning a core", p50, p99, busy_rate, p50 / lp50, f"{busy_fail} failed"))
     if extras:
-        times, rate, _, _ = clients(url, 1, K, seconds, "json")
+        times, rate, _, _, _ = clients(url, 1, K, seconds, "json")
         p50, p99 = percentiles(times)
         rows.append(("session step, base64 JSON frame, 1 client", p50, p99, rate, p50 / lp50, ""))
         frames = np.random.default_rng(1).integers(0, 256, (K, 3, 72, 128), dtype=np.uint8)
