@@ -42,10 +42,11 @@ class _Pending:
 
 class MicroBatcher:
     def __init__(self, run_batch: Callable[[Sequence[Any]], Sequence[Any]], *, max_wait_s: float = 0.002, max_batch: int = 32,
-                 concurrency: int = 1, slots: "CoreSlots | None" = None, clock: Callable[[], float] = time.monotonic):
+                 concurrency: int | None = None, slots: "CoreSlots | None" = None, clock: Callable[[], float] = time.monotonic):
         self.run_batch, self.max_wait_s, self.max_batch, self.clock = run_batch, max_wait_s, max_batch, clock
-        self.concurrency = concurrency  # batches that may run at once (each in its leader's thread)
         self.slots = slots  # the cores a running batch may hold (None: it runs wherever the scheduler puts it)
+        # batches that may run at once (each in its leader's thread): by default one per slot, else one
+        self.concurrency = concurrency or (len(slots.cpus) if slots is not None else 1)
         self._cond = threading.Condition()
         self._queue: list[_Pending] = []
         self._running = 0

@@ -203,8 +203,7 @@ class Sessions:
             per_model = self._batchers.setdefault(model, {})
             if kind not in per_model:
                 per_model[kind] = MicroBatcher(self._run_steps if kind == "step" else _contexts_runner(model, self.bf16),
-                                               max_wait_s=self.batch_wait_s, concurrency=len(self.batch_slots.cpus) if self.batch_slots else 1,
-                                               slots=self.batch_slots)
+                                               max_wait_s=self.batch_wait_s, slots=self.batch_slots)
             return per_model[kind]
 
     def batching_counts(self) -> dict[str, int]:
