@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.recipes import ExperimentPlan
-from experiments.runner import BEST, median_seconds_per_step, per_seed_returns, seconds_per_step
+from experiments.runs import BEST, median_seconds_per_step, per_seed_returns, seconds_per_step
 from experiments.stats import bootstrap_mean, paired_difference
 
 LABELS = {("baseline", "standard"): ("Baseline", "PE"), ("baseline", "none"): ("Baseline", "No PE"),

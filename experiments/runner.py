@@ -22,8 +22,8 @@ can run three ways; the driver alone writes result files, so ``results/`` fills 
   where ``runs_dir`` is storage every node shares, and trains again from the start otherwise.
   SIGINT/SIGTERM write ``runs_dir/STOP``: running tasks that see it checkpoint and return.
 
-``experiment_status`` reads both folders (no Ray, no torch): done, running or stopped (with the
-step), missing, the seconds per step measured on this machine, and the time left.
+What runs a plan holds and what their result files say (names, targets, step costs) is
+``experiments.runs``, which the status and the report read too.
 """
 
 from __future__ import annotations
@@ -31,24 +31,20 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 import os
 import signal
 import socket
-import statistics
 import time
 from pathlib import Path
 from typing import Callable
 
 from datasets.writer import sha256_of
 from experiments.recipes import ExperimentPlan
-from training.progress import cpu_seconds_per_step
+from experiments.runs import PROGRESS_FILE, RunSpec, is_done, planned_runs
 
 log = logging.getLogger(__name__)
 
-BEST = "best"  # the target label of "the training data's best episode return"
 CURVE_EVERY = 10  # loss curve points kept in a result file
-PROGRESS_FILE = "progress.json"  # in a run's checkpoint folder, rewritten while it trains
 PROGRESS_EVERY_S = 10.0
 STOP_FILE = "STOP"  # in runs_dir: Ray tasks that see it checkpoint and return
 MAX_RETRIES = 3  # Ray retries of a run whose worker process or node died
@@ -127,56 +123,6 @@ class RunnerConfig:
         if self.address is not None:
             return 1  # a cluster's nodes pack one 1-thread run per CPU
         return max(1, len(os.sched_getaffinity(0)) // self.parallel)
-
-
-def parse_combos(text: str | None) -> tuple[tuple[str, str], ...] | None:
-    """'msat/standard,baseline/none' -> (('msat', 'standard'), ('baseline', 'none'))."""
-    if not text:
-        return None
-    out = []
-    for item in text.split(","):
-        variant, sep, pe = item.strip().partition("/")
-        if not sep or not variant or not pe:
-            raise ValueError(f"--combos takes comma-separated VARIANT/PE pairs such as msat/standard, got {item.strip()!r}")
-        out.append((variant, pe))
-    return tuple(out)
-
-
-@dataclasses.dataclass(frozen=True)
-class RunSpec:
-    """One planned run: a (variant, pe, seed) and the targets it is evaluated at."""
-    name: str
-    variant: str
-    pe: str
-    seed: int
-    targets: tuple[tuple[str, float], ...]
-
-
-def run_name(variant: str, pe: str, seed: int) -> str:
-    return f"{variant}__{pe}__{seed}"
-
-
-def targets_for(plan: ExperimentPlan, variant: str, pe: str, seed: int, best: float) -> dict[str, float]:
-    """Label -> initial return-to-go: the data's best, the plan's extra targets, and on seed 0 PE
-    runs of the three tokenisers the return-conditioning targets."""
-    out = {BEST: best}
-    for t in plan.extra_targets:
-        out[f"{t:g}"] = t
-    if seed == 0 and pe == "standard":
-        for t in plan.conditioning_targets:
-            out[f"{t:g}"] = t
-    return out
-
-
-def planned_runs(plan: ExperimentPlan, best: float = math.nan, combos=None, max_seeds: int | None = None) -> list[RunSpec]:
-    """Every run of the plan (or of ``combos``, in their order), seed-major."""
-    seeds = plan.seeds if max_seeds is None else min(plan.seeds, max_seeds)
-    return [RunSpec(run_name(v, pe, seed), v, pe, seed, tuple(targets_for(plan, v, pe, seed, best).items()))
-            for seed in range(seeds) for v, pe in (combos or plan.combos)]
-
-
-def is_done(result: dict | None, spec: RunSpec) -> bool:
-    return result is not None and {label for label, _ in spec.targets} <= set(result["evaluations"])
 
 
 def write_json(path: Path, obj: dict) -> None:
@@ -317,28 +263,6 @@ def train_and_evaluate(job: RunJob, on_event: Callable[[str], None] | None = Non
         say(f"{spec.name}: target {label} ({target:.2f}): return {ev['return_mean']:.2f} ± {ev['return_std']:.2f}, "
             f"vest {ev['vest_rate']:.0%}")
     return {"result": result, "stopped": False, "events": events}
-
-
-def seconds_per_step(result: dict) -> tuple[float | None, bool]:
-    """What an optimizer step of a finished run cost on its machine, and whether that is CPU time:
-    its training process's CPU seconds per thread per step where the result records them (time the
-    run spent paused, as a study lane is while the test suite runs, is not in it), else wall seconds
-    per step (older results: pauses included, so an overestimate)."""
-    if not result.get("curve"):
-        return None, False
-    steps = result["curve"][-1][0]
-    if result.get("train_cpu_s"):
-        return cpu_seconds_per_step(result["train_cpu_s"], (result.get("machine") or {}).get("threads") or 1, steps), True
-    return (result["train_wall_s"] / steps, False) if result.get("train_wall_s") else (None, False)
-
-
-def median_seconds_per_step(results: list[dict]) -> float | None:
-    """The median step cost of these runs: over those measured in CPU time when there are any (wall
-    times count pauses, so the two are not mixed), else over their wall times."""
-    costs = [seconds_per_step(r) for r in results]
-    cpu = [v for v, by_cpu in costs if v and by_cpu]
-    values = cpu or [v for v, _ in costs if v]
-    return statistics.median(values) if values else None
 
 
 class _ProgressFile:
@@ -492,7 +416,3 @@ def _reference_rows(config: RunnerConfig, data_facts: dict, on_event) -> None:
         ev = evaluate(policy, config.episodes, seed=0, num_envs=config.envs).to_json()
         write_json(path, {**ev, "label": label, "dataset": data_facts, "wall_s": time.perf_counter() - t0})
         on_event(f"{label}: return {ev['return_mean']:.2f} ± {ev['return_std']:.2f}")
-
-
-def per_seed_returns(results: list[dict], label: str = BEST) -> list[list[float]]:
-    return [r["evaluations"][label]["returns"] for r in sorted(results, key=lambda r: r["train_seed"]) if label in r["evaluations"]]

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from experiments.recipes import ExperimentPlan
-from experiments.runner import PROGRESS_FILE, RunSpec, median_seconds_per_step, planned_runs, seconds_per_step
+from experiments.runs import PROGRESS_FILE, RunSpec, median_seconds_per_step, planned_runs, seconds_per_step
 
 RUNNING_IF_UPDATED_S = 420.0  # a checkpoint older than this (default checkpoint interval 300 s) is a stopped run
 

@@ -94,7 +94,8 @@ def experiment_run(
     from datasets import DatasetError
     from experiments.recipes import experiments
     from experiments.report import write_index
-    from experiments.runner import default_parallel, parse_combos, run_experiment
+    from experiments.runner import default_parallel, run_experiment
+    from experiments.runs import parse_combos
 
     try:
         config = _runner_config(name, data, runs, results, recipes, preset=preset, episodes=episodes, eval_workers=eval_workers,

@@ -8,7 +8,8 @@ import time
 import pytest
 
 from experiments.recipes import ExperimentPlan
-from experiments.runner import PROGRESS_FILE, RunnerConfig, parse_combos, planned_runs
+from experiments.runner import RunnerConfig
+from experiments.runs import PROGRESS_FILE, parse_combos, planned_runs
 from experiments.status import experiment_status, format_status, this_machine
 
 PLAN = ExperimentPlan(name="demo", regime="expert", combos=(("baseline", "standard"), ("msat", "standard")), seeds=2,
