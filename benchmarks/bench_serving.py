@@ -159,6 +159,8 @@ def clients(url: str, n: int, context: int, seconds: float, transport: str = "ra
     """n clients at once (one: in this process; more: one process each) -> latencies, total steps/s, failures,
     where the CPU went (the server's and the clients' CPU ms per step while they stepped), and the
     steps/s that this machine's cores would allow at that CPU cost per step, all of them busy with it."""
+    from services.limits import machine_cores
+
     server = psutil.Process(server_pid) if server_pid else None
     marks: list[float] = []  # the server's CPU seconds when the clients start stepping, and when they have stopped
 
@@ -184,7 +186,7 @@ def clients(url: str, n: int, context: int, seconds: float, transport: str = "ra
     steps = max(1, len(times))
     server_ms, client_ms = 1e3 * server_cpu / steps, 1e3 * sum(r[3] for r in results) / steps
     cpu = f"CPU ms/step: server {server_ms:.2f}, clients {client_ms:.2f}"
-    ceiling = os.cpu_count() * 1e3 / (server_ms + client_ms)
+    ceiling = machine_cores() * 1e3 / (server_ms + client_ms)  # the cores this benchmark, its server and clients may use
     return times, sum(len(r[0]) / r[2] for r in results), sum(r[1] for r in results), cpu, ceiling
 
 
