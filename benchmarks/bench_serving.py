@@ -46,6 +46,7 @@ TOKEN = "bench-token-0123456789abcdef"
 CLIENTS = 8
 
 from harness import free_port  # noqa: E402 - after the path it is found on
+from services.limits import machine_cores  # noqa: E402
 
 
 def tiny_run(tmp: Path) -> Path:
@@ -159,8 +160,6 @@ def clients(url: str, n: int, context: int, seconds: float, transport: str = "ra
     """n clients at once (one: in this process; more: one process each) -> latencies, total steps/s, failures,
     where the CPU went (the server's and the clients' CPU ms per step while they stepped), and the
     steps/s that this machine's cores would allow at that CPU cost per step, all of them busy with it."""
-    from services.limits import machine_cores
-
     server = psutil.Process(server_pid) if server_pid else None
     marks: list[float] = []  # the server's CPU seconds when the clients start stepping, and when they have stopped
 
@@ -279,7 +278,7 @@ def main() -> None:
         info = install_model(home, run_dir, "bench")
         K = info["context_len"]
         bf16, why = native_cpu_bf16()
-        print(f"# serving benchmark: {cpu_model()}, {os.cpu_count()} cores ({why}); model {info} (run {run_dir})")
+        print(f"# serving benchmark: {cpu_model()}, {machine_cores()} cores ({why}); model {info} (run {run_dir})")
         for k, threads in enumerate(int(t) for t in args.threads.split(",")):
             server, url = start_server(home, threads, tmp / "server.log")
             try:
