@@ -160,6 +160,21 @@ class EpisodeBuffer:
         return float(np.sum(np.asarray(self.rewards, dtype=np.float64)))
 
 
+def _write_frames(ds: h5py.Dataset, start: int, frames: list[np.ndarray]) -> None:
+    """``frames`` into ``ds[start:start + len(frames)]``, one chunk's rows at a time.
+
+    Stacking a whole episode first held a second copy of its frames (up to ~14 MB for a 525-step
+    episode) beside the episode buffers: the rollout actors' memory peaks. The file's bytes are the
+    same either way (tested): HDF5 compresses whole chunks, whatever the writes that filled them."""
+    rows = ds.chunks[0]
+    end = start + len(frames)
+    a = start
+    while a < end:
+        b = min(end, (a // rows + 1) * rows)
+        ds[a:b] = np.stack(frames[a - start : b - start]).astype(np.uint8, copy=False)
+        a = b
+
+
 class ShardWriter:
     """Appends whole episodes to one shard file; ``close()`` renames it into place."""
 
@@ -217,23 +232,25 @@ class ShardWriter:
         if self.episodes >= EPISODES_PER_SLOT:
             raise DatasetError(f"{self.tmp_path}: shard is full ({EPISODES_PER_SLOT} episodes); open a new slot")
         n = len(episode)
-        obs = np.stack(episode.obs).astype(np.uint8, copy=False)
+        frames = episode.obs  # written one chunk's rows at a time (_write_frames), never stacked whole
         actions = np.stack(episode.actions)
-        if obs.shape != (n, *OBS_SHAPE):
-            raise DatasetError(f"observations have shape {obs.shape[1:]}, expected {OBS_SHAPE}")
+        wrong = next((t for t, f in enumerate(frames) if np.shape(f) != OBS_SHAPE), None)
+        if wrong is not None:
+            raise DatasetError(f"observation {wrong} of the episode has shape {np.shape(frames[wrong])}, expected {OBS_SHAPE}")
         if actions.shape != (n, len(ACTION_NVEC)) or (actions < 0).any() or (actions >= np.array(ACTION_NVEC)).any():
             raise DatasetError(f"actions must be (T, 4) with values below {ACTION_NVEC}")
         terminated = np.zeros(n, dtype=bool)
         truncated = np.zeros(n, dtype=bool)
         terminated[-1], truncated[-1] = episode.terminated, episode.truncated
         columns = {
-            "obs": obs,
             "action": actions,
             "reward": np.asarray(episode.rewards, dtype=np.float32),
             "terminated": terminated,
             "truncated": truncated,
         }
         start = self.steps
+        self._steps["obs"].resize(start + n, axis=0)
+        _write_frames(self._steps["obs"], start, frames)
         for name, values in columns.items():
             ds = self._steps[name]
             ds.resize(start + n, axis=0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import tracemalloc
 
 import h5py
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 
 from conftest import run_cli, synthetic_episode, write_synthetic
 from datasets import DatasetError, DatasetWriter, ManifestError, ShardError, TrajectoryDataset, verify_dataset
-from datasets.writer import sha256_of
+from datasets.writer import ShardWriter, sha256_of
 from workers.episodes import RandomBatchedPolicy, record_episodes
 
 
@@ -40,6 +41,37 @@ def test_real_episodes_round_trip_with_every_codec(tmp_path, codec):
         h5 = ds.shards[0].h5["steps/obs"]
         assert h5.chunks == (16, 3, 72, 128)
         assert (h5._filters != {}) == (codec != "none")
+
+
+# A shard's sha256 as the writer made it before frames were written chunk by chunk (83f3b15): a dataset
+# regenerated from its recipe must keep the manifest hash that its committed results record.
+SHARD_SHA256_OF_WHOLE_EPISODE_WRITES = {
+    "zstd": "c50db17f29fa95b072332e0821c98c84dc5d47cd668d7c0d45f5a7a9971c94c4",
+    "gzip": "1dbec714c0340dd14f99ee2c3353925e679838be1413622d8f14b4b0deb7c042",
+    "none": "7ee0780701bfe14dfa33035f7f34cad28fd27b803b0c737864ae66253f06ccd9",
+}
+
+
+@pytest.mark.parametrize("codec", sorted(SHARD_SHA256_OF_WHOLE_EPISODE_WRITES))
+def test_shard_bytes_are_those_of_whole_episode_writes(tmp_path, codec):
+    writer = ShardWriter(tmp_path, 0, codec)
+    for k, n in enumerate([1, 15, 16, 17, 40, 3]):  # episodes that start and end inside chunks (16 frames) and on their edges
+        writer.add_episode(synthetic_episode(n, seed=k))
+    assert writer.close().sha256 == SHARD_SHA256_OF_WHOLE_EPISODE_WRITES[codec]
+
+
+def test_writing_an_episode_holds_no_stacked_copy_of_its_frames(tmp_path):
+    writer = ShardWriter(tmp_path, 0, "zstd")
+    writer.add_episode(synthetic_episode(5, seed=0))  # the next episode starts inside a chunk
+    episode = synthetic_episode(300, seed=1)  # 300 frames: 7.9 MB
+    tracemalloc.start()
+    try:
+        writer.add_episode(episode)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    writer.close()
+    assert peak < 1.5 * 2**20, f"{peak / 2**20:.1f} MB allocated while writing (one chunk of 16 frames is 0.42 MB)"
 
 
 def test_manifest_records_provenance_and_shards(random_dataset):
@@ -182,6 +214,10 @@ def test_writer_refuses_unfinished_episode_and_existing_dataset(tmp_path):
     w = ShardWriter(tmp_path / "d", slot=1)
     with pytest.raises(DatasetError, match="unfinished episode"):
         w.add_episode(ep)
+    bad = synthetic_episode(20, seed=0)
+    bad.obs[7] = np.zeros((3, 64, 64), np.uint8)
+    with pytest.raises(DatasetError, match=r"observation 7 of the episode has shape \(3, 64, 64\), expected \(3, 72, 128\)"):
+        w.add_episode(bad)
     w.abort()
     assert not any(p.name.endswith(".tmp") for p in (tmp_path / "d").iterdir())
     with pytest.raises(ValueError, match="unknown codec 'brotli'; choose one of zstd, lz4, gzip, none"):
