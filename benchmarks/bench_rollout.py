@@ -17,7 +17,8 @@ Figures, each in steady state (start-up excluded):
   example) on the same scenario, W rollout workers x E envs (double-buffered: 2 splits), one
   inference worker, the same network (convnet_simple, GRU 512) with the expert's weights, 1 torch
   thread per process as Sample Factory sets it; agent steps/s (x4 = frames/s);
-* PSS per rollout actor (median and max of samples taken during each rollout);
+* PSS per rollout actor (median and max of samples taken during each rollout while all its actors
+  run; apart, a survivor's once another actor has exited);
 * shard writing: one core's ms per step to write the rollout's own episodes again with its codec;
 * the ceiling: core time per step of the engines at E envs per process, plus the policy at the
   matmul peak measured here (bf16 where the CPU runs it natively, fp32 elsewhere), plus the shard
@@ -130,12 +131,18 @@ def _tree_cpu_seconds() -> float:
 
 def rollout(policy: str, workers: int, envs: int, steps: int, inference: str, tmp: Path) -> dict:
     """`roll_out` in steady state: steps/s, the share of the cores its processes used, and PSS
-    samples (MB) of its actors, taken every 0.25 s from another thread (mid-chunk too)."""
+    samples (MB) of its actors, taken every 0.25 s from another thread (mid-chunk too).
+
+    The samples taken once an actor has exited go apart (``pss_after_exit``): the pages it shared
+    with the others (torch's and Ray's libraries) then count whole to each survivor, whose PSS rises
+    by ~30 MB while its RSS stays (measured: 282 -> 313 MB PSS, 397 -> 397 MB RSS); that is the PSS
+    of an actor that runs alone, not memory that the rollout took."""
     from workers.rollout import RolloutConfig, roll_out
 
     reports: list[tuple[float, int, float]] = []
     pids: set[int] = set()
     pss: list[float] = []
+    pss_after_exit: list[float] = []
     done = threading.Event()
 
     def on_progress(p) -> None:
@@ -143,12 +150,15 @@ def rollout(policy: str, workers: int, envs: int, steps: int, inference: str, tm
         pids.update(p.worker_pids.values())
 
     def sample_memory() -> None:
+        exited = False
         while not done.wait(0.25):
+            taken = []
             for pid in list(pids):
                 try:
-                    pss.append(psutil.Process(pid).memory_full_info().pss / 2**20)
-                except psutil.Error:
-                    pass
+                    taken.append(psutil.Process(pid).memory_full_info().pss / 2**20)
+                except psutil.Error:  # gone: from now on every sample is a survivor's
+                    exited = True
+            (pss_after_exit if exited else pss).extend(taken)
 
     sampler = threading.Thread(target=sample_memory, daemon=True)
     sampler.start()
@@ -161,7 +171,8 @@ def rollout(policy: str, workers: int, envs: int, steps: int, inference: str, tm
     start = next(r for r in reports if r[1] >= 0.2 * steps)
     end = [r for r in reports if r[1] <= 0.9 * steps][-1]
     wall = end[0] - start[0]
-    return {"sps": (end[1] - start[1]) / wall, "cpu_share": (end[2] - start[2]) / (wall * psutil.cpu_count()), "pss": pss}
+    return {"sps": (end[1] - start[1]) / wall, "cpu_share": (end[2] - start[2]) / (wall * psutil.cpu_count()), "pss": pss,
+            "pss_after_exit": pss_after_exit}
 
 
 def _expert_in_sample_factory_layout(model, policy: str) -> dict:
@@ -282,7 +293,10 @@ def main() -> None:
     print(f"raw env steps/s ({W} processes x {E} envs round-robin, as an actor steps them)       {raw_e:8.0f}   "
           f"(before {raw_e_before:.0f}, after {raw_e_after:.0f}), ratio to raw {raw_e / raw:.2f}")
     for (m, e), r in rollouts.items():
-        pss_text = f"PSS per actor median {np.median(r['pss']):.0f} MB, max {np.max(r['pss']):.0f} MB" if r["pss"] else "PSS not sampled"
+        pss_text = (f"PSS per actor while all run: median {np.median(r['pss']):.0f} MB, max {np.max(r['pss']):.0f} MB"
+                    if r["pss"] else "PSS not sampled")
+        if r["pss_after_exit"]:
+            pss_text += f" (a survivor once another actor exited, its shared pages now its own: max {np.max(r['pss_after_exit']):.0f} MB)"
         print(f"rollout steps/s (expert, inference {m:5s}, {W} Ray actors x {e:2d} envs, {codec} shards) {r['sps']:8.0f}   "
               f"ratio to raw {r['sps'] / raw:.2f}   cores busy {r['cpu_share']:.0%}   {pss_text}")
     print(f"Sample Factory sampler (SyncSamplingAPI: {W} workers x {E} envs, 2 splits, 1 inference worker, expert weights)"
