@@ -29,12 +29,13 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import threading
 import warnings
 import weakref
 from collections import deque
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 import torch
@@ -137,6 +138,7 @@ def act_on_contexts(model: DecisionTransformer, contexts: Sequence[Context], *, 
 _SERVING: "weakref.WeakKeyDictionary[DecisionTransformer, dict[bool, DecisionTransformer]]" = weakref.WeakKeyDictionary()
 _SERVING_LOCK = threading.Lock()  # the server runs batches of one model side by side
 _SERVING_COPIES: "weakref.WeakSet[DecisionTransformer]" = weakref.WeakSet()  # frozen: their weights never change
+_PACKED: "weakref.WeakKeyDictionary[DecisionTransformer, tuple[torch.Tensor, ...]]" = weakref.WeakKeyDictionary()
 
 
 def serving_model(model: DecisionTransformer, bf16: bool) -> DecisionTransformer:
@@ -148,7 +150,8 @@ def serving_model(model: DecisionTransformer, bf16: bool) -> DecisionTransformer
     once: casting them per step cost ~1 ms of a 5 ms cpu-preset step), each Linear casts its input
     to bf16 as autocast would (:class:`_Bf16Linear`, weights prepacked for oneDNN where this torch
     has that), LayerNorms and embeddings stay fp32. Same logits as the autocast pass, bit for bit
-    (tested), ~15% less time per cpu-preset step (no autocast dispatch, no per-call weight reorder)."""
+    (tested), ~15% less time per cpu-preset step (no autocast dispatch), and ~8% less again with the
+    packed weights in the traced graphs too (3.64 -> 3.33 ms a step, one sitting)."""
     with _SERVING_LOCK:
         copies = _SERVING.setdefault(model, {})
         if bf16 not in copies:
@@ -164,14 +167,17 @@ def serving_model(model: DecisionTransformer, bf16: bool) -> DecisionTransformer
             twin.freeze_first_conv()
             copies[bf16] = twin
             _SERVING_COPIES.add(twin)
+            _PACKED[twin] = tuple(m.packed for m in twin.modules() if isinstance(m, _Bf16Linear) and m.packed is not None)
         return copies[bf16]
 
 
 class _Bf16Linear(torch.nn.Module):
     """A Linear of a serving copy: input cast to bf16, bf16 weights, bf16 out (autocast's rule for a
     Linear). Where torch has oneDNN's packed-weight linear, the weight is reordered for it once
-    (the plain call reorders it at every call); kept only if it gives exactly F.linear's answer on
-    a probe, so the choice never changes a logit."""
+    (the plain call reorders it at every call: 52 against 36 us for 176 x 128 -> 384); kept only if
+    it gives exactly F.linear's answer on a probe, so the choice never changes a logit. The packed
+    weight is an opaque tensor, which a trace cannot hold as a constant: the traced graphs take the
+    copy's packed weights as inputs (:func:`_packed_weights`)."""
 
     def __init__(self, linear: torch.nn.Linear):
         super().__init__()
@@ -181,9 +187,20 @@ class _Bf16Linear(torch.nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x.to(torch.bfloat16)
-        if self.packed is not None and not torch.jit.is_tracing():  # a trace cannot hold oneDNN's opaque tensor
-            return torch.ops.mkldnn._linear_pointwise(x, self.packed, self.bias, "none", [], "")
+        if self.packed is not None:  # the kernel reads its input as contiguous
+            return _packed_linear()(x.contiguous(), self.packed, self.bias)
         return F.linear(x, self.weight, self.bias)
+
+
+def _linear_on_packed(x: torch.Tensor, packed: torch.Tensor, bias: Optional[torch.Tensor]) -> torch.Tensor:
+    return torch.ops.mkldnn._linear_pointwise(x, packed, bias, "none", [], "")
+
+
+@functools.cache
+def _packed_linear() -> Callable:
+    """oneDNN's linear on a packed weight, scripted (a trace cannot record the op's empty list of
+    scalars; a scripted call inside it can)."""
+    return torch.jit.script(_linear_on_packed)
 
 
 def _packed_weight(weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor | None:
@@ -194,10 +211,15 @@ def _packed_weight(weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Ten
         with torch.inference_mode():
             packed = mkldnn._reorder_linear_weight(weight, None)
             probe = torch.randn(3, 7, weight.shape[1], generator=torch.Generator().manual_seed(0)).to(torch.bfloat16)
-            same = torch.equal(mkldnn._linear_pointwise(probe, packed, bias, "none", [], ""), F.linear(probe, weight, bias))
+            same = torch.equal(_packed_linear()(probe, packed, bias), F.linear(probe, weight, bias))
     except RuntimeError:  # a build without the kernel for this dtype or CPU
         return None
     return packed if same else None
+
+
+def _packed_weights(net: DecisionTransformer) -> tuple[torch.Tensor, ...]:
+    """A serving copy's oneDNN-packed weights: extra inputs of its traced graphs (:func:`_through_trace`)."""
+    return _PACKED.get(net, ())
 
 
 def _last_step(net: DecisionTransformer, rtg, actions, timesteps, states) -> torch.Tensor:
@@ -211,14 +233,16 @@ def _encode(net: DecisionTransformer, frames) -> torch.Tensor:
 
 
 class _Pass(torch.nn.Module):
-    """A serving pass of ``net`` as a module, for the tracer."""
+    """A serving pass of ``net`` as a module, for the tracer: its inputs are the pass's, then the copy's
+    packed weights, which the Linears use as their own attributes (the same tensors: the tracer
+    records them as these inputs)."""
 
     def __init__(self, net: DecisionTransformer, run):
         super().__init__()
         self.net, self.run = net, run
 
     def forward(self, *args: torch.Tensor) -> torch.Tensor:
-        return self.run(self.net, *args)
+        return self.run(self.net, *args[: len(args) - len(_packed_weights(self.net))])
 
 
 @dataclasses.dataclass
@@ -239,9 +263,8 @@ def _through_trace(net: DecisionTransformer, pass_: Callable, args: tuple) -> to
     1.06x one thread's steps, traced 2.0x), and it skips the modules' Python calls. The passes have
     no branch on values, so a graph that gives the eager answer bit for bit once at a batch size
     gives it at every input of that size: the first call at each size runs both and compares;
-    a size where they differ (or a shape the trace fixed) stays eager. The Linears run their plain
-    bf16 kernel in a trace, which gives the packed kernel's answer bit for bit
-    (:func:`_packed_weight` keeps a packed weight only then)."""
+    a size where they differ (or a shape the trace fixed) stays eager. The copy's packed Linear
+    weights go in as the graph's last inputs (:func:`_packed_weights`)."""
     B = args[-1].shape[0]
     trace = _TRACED.get(net, {}).get(pass_)
     if trace is None or B not in trace.exact:
@@ -251,7 +274,7 @@ def _through_trace(net: DecisionTransformer, pass_: Callable, args: tuple) -> to
                 with warnings.catch_warnings():  # the tracer's notes on shapes read as Python ints: checked per batch size
                     warnings.simplefilter("ignore")
                     try:
-                        graph = torch.jit.trace(_Pass(net, pass_), args, check_trace=False)
+                        graph = torch.jit.trace(_Pass(net, pass_), (*args, *_packed_weights(net)), check_trace=False)
                     except RuntimeError:
                         graph = None
                 traces[pass_] = _Trace(graph, {})
@@ -259,11 +282,14 @@ def _through_trace(net: DecisionTransformer, pass_: Callable, args: tuple) -> to
             if B not in trace.exact:
                 want = pass_(net, *args)
                 try:
-                    trace.exact[B] = trace.graph is not None and torch.equal(trace.graph(*args), want)
+                    trace.exact[B] = trace.graph is not None and torch.equal(trace.graph(*args, *_packed_weights(net)), want)
                 except RuntimeError:  # a shape the trace fixed
                     trace.exact[B] = False
                 return want
-    return trace.graph(*args) if trace.exact[B] else pass_(net, *args)
+    return trace.graph(*args, *_packed_weights(net)) if trace.exact[B] else pass_(net, *args)
+
+
+
 
 
 def last_step_logits(net: DecisionTransformer, rtg: torch.Tensor, actions: torch.Tensor, timesteps: torch.Tensor,

@@ -149,7 +149,7 @@ def test_the_serving_copy_runs_traced_graphs_that_give_the_eager_answers(variant
     each new batch size, on that call's input only; here they must give the eager answers on other
     inputs of those sizes too. Shorter contexts, several frames a row, and a model that is not a
     frozen serving copy run eagerly."""
-    from training.dt_player import _TRACED, _encode, _last_step, encode_frames, last_step_logits, serving_model
+    from training.dt_player import _TRACED, _encode, _last_step, _packed_weights, encode_frames, last_step_logits, serving_model
 
     model = _model(variant, pe)  # context_len 6
     twin = serving_model(model, bf16)
@@ -166,6 +166,8 @@ def test_the_serving_copy_runs_traced_graphs_that_give_the_eager_answers(variant
     assert sorted(traces, key=lambda c: c.__name__) == [_encode, _last_step]
     for trace in traces.values():
         assert isinstance(trace.graph, torch.jit.ScriptModule) and trace.exact == {1: True, 3: True}
+    if _packed_weights(twin):  # bf16 where torch has oneDNN's packed linear: the graphs run it too, on their weight inputs
+        assert all("mkldnn::_linear_pointwise" in str(trace.graph.inlined_graph) for trace in traces.values())
     rtg, obs, actions, t = _batch(2, 4, seed=15)
     with torch.inference_mode():
         states = twin.encode_states(obs)
