@@ -29,19 +29,19 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import functools
 import threading
 import warnings
 import weakref
 from collections import deque
 from pathlib import Path
-from typing import Callable, Optional, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
 from torch.nn import functional as F
 
 from datasets.schema import ACTION_NVEC
+from hardware.packed import Bf16Linear, packed_weights
 from training.models import DecisionTransformer
 from training.models.heads import ActionHeads
 
@@ -148,10 +148,11 @@ def serving_model(model: DecisionTransformer, bf16: bool) -> DecisionTransformer
     In fp32 it computes exactly what the model computes. For bf16 it computes what the model
     computes under bf16 autocast, without autocast: its Linear and Conv weights are bf16 (cast
     once: casting them per step cost ~1 ms of a 5 ms cpu-preset step), each Linear casts its input
-    to bf16 as autocast would (:class:`_Bf16Linear`, weights prepacked for oneDNN where this torch
-    has that), LayerNorms and embeddings stay fp32. Same logits as the autocast pass, bit for bit
-    (tested), ~15% less time per cpu-preset step (no autocast dispatch), and ~8% less again with the
-    packed weights in the traced graphs too (3.64 -> 3.33 ms a step, one sitting)."""
+    to bf16 as autocast would (:class:`hardware.packed.Bf16Linear`: weights prepacked for oneDNN
+    where this torch has that, in the traced graphs too), LayerNorms and embeddings stay fp32. Same
+    logits as the autocast pass, bit for bit (tested), ~15% less time per cpu-preset step (no
+    autocast dispatch), and ~10% less again since the traced graphs run the packed weights too
+    (3.64 -> 3.29 ms a step in one sitting)."""
     with _SERVING_LOCK:
         copies = _SERVING.setdefault(model, {})
         if bf16 not in copies:
@@ -162,59 +163,13 @@ def serving_model(model: DecisionTransformer, bf16: bool) -> DecisionTransformer
                         module.to(torch.bfloat16)
                     for name, child in module.named_children():
                         if isinstance(child, torch.nn.Linear):
-                            setattr(module, name, _Bf16Linear(child))
+                            setattr(module, name, Bf16Linear(child))
             twin.requires_grad_(False)
             twin.freeze_first_conv()
             copies[bf16] = twin
             _SERVING_COPIES.add(twin)
-            _PACKED[twin] = tuple(m.packed for m in twin.modules() if isinstance(m, _Bf16Linear) and m.packed is not None)
+            _PACKED[twin] = packed_weights(twin)
         return copies[bf16]
-
-
-class _Bf16Linear(torch.nn.Module):
-    """A Linear of a serving copy: input cast to bf16, bf16 weights, bf16 out (autocast's rule for a
-    Linear). Where torch has oneDNN's packed-weight linear, the weight is reordered for it once
-    (the plain call reorders it at every call: 52 against 36 us for 176 x 128 -> 384); kept only if
-    it gives exactly F.linear's answer on a probe, so the choice never changes a logit. The packed
-    weight is an opaque tensor, which a trace cannot hold as a constant: the traced graphs take the
-    copy's packed weights as inputs (:func:`_packed_weights`)."""
-
-    def __init__(self, linear: torch.nn.Linear):
-        super().__init__()
-        self.weight = torch.nn.Parameter(linear.weight.detach().to(torch.bfloat16), requires_grad=False)
-        self.bias = None if linear.bias is None else torch.nn.Parameter(linear.bias.detach().to(torch.bfloat16), requires_grad=False)
-        self.packed = _packed_weight(self.weight, self.bias)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x.to(torch.bfloat16)
-        if self.packed is not None:  # the kernel reads its input as contiguous
-            return _packed_linear()(x.contiguous(), self.packed, self.bias)
-        return F.linear(x, self.weight, self.bias)
-
-
-def _linear_on_packed(x: torch.Tensor, packed: torch.Tensor, bias: Optional[torch.Tensor]) -> torch.Tensor:
-    return torch.ops.mkldnn._linear_pointwise(x, packed, bias, "none", [], "")
-
-
-@functools.cache
-def _packed_linear() -> Callable:
-    """oneDNN's linear on a packed weight, scripted (a trace cannot record the op's empty list of
-    scalars; a scripted call inside it can)."""
-    return torch.jit.script(_linear_on_packed)
-
-
-def _packed_weight(weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor | None:
-    mkldnn = torch.ops.mkldnn
-    if not (torch.backends.mkldnn.is_available() and hasattr(mkldnn, "_reorder_linear_weight") and hasattr(mkldnn, "_linear_pointwise")):
-        return None
-    try:
-        with torch.inference_mode():
-            packed = mkldnn._reorder_linear_weight(weight, None)
-            probe = torch.randn(3, 7, weight.shape[1], generator=torch.Generator().manual_seed(0)).to(torch.bfloat16)
-            same = torch.equal(_packed_linear()(probe, packed, bias), F.linear(probe, weight, bias))
-    except RuntimeError:  # a build without the kernel for this dtype or CPU
-        return None
-    return packed if same else None
 
 
 def _packed_weights(net: DecisionTransformer) -> tuple[torch.Tensor, ...]:

@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from datasets.schema import ACTION_NVEC, OBS_SHAPE
+from hardware.packed import Bf16Linear
 from workers.policy_knobs import ActionMixing, check_inference_mode
 
 NORM_EPS = 1e-5  # Sample Factory's _NORM_EPS
@@ -112,7 +113,8 @@ class FastAppoPolicyNet(nn.Module):
     * the convolutions' weights channels-last (oneDNN then runs all three channels-last; turning
       the input itself channels-last cost more than it saved), and they and the Linear's and GRU's
       matmul weights cast once to ``dtype`` (bf16 where the CPU runs it natively: oneDNN's AMX
-      kernels; fp32 elsewhere);
+      kernels, the matmul weights prepacked for them, :class:`hardware.packed.Bf16Linear`, which
+      gives the plain bf16 call's bits in 55-60% of its time at 16 envs; fp32 elsewhere);
     * the GRU's gates, its hidden state and the heads in fp32, so rounding does not pile up along
       an episode.
     """
@@ -125,11 +127,12 @@ class FastAppoPolicyNet(nn.Module):
             self.register_buffer("scale", (1.0 / (255.0 * sigma))[None])  # (1, 3, 72, 128)
             self.register_buffer("offset", (-net.obs_mean.float() / sigma)[None])
             self.conv = copy.deepcopy(net.conv).to(dtype=dtype, memory_format=torch.channels_last)
-            self.fc = copy.deepcopy(net.fc).to(dtype)
-            self.gru_ih = nn.Linear(net.gru.input_size, 3 * net.rnn_size).to(dtype)
-            self.gru_hh = nn.Linear(net.rnn_size, 3 * net.rnn_size).to(dtype)
-            for ours, w, b in ((self.gru_ih, net.gru.weight_ih, net.gru.bias_ih), (self.gru_hh, net.gru.weight_hh, net.gru.bias_hh)):
+            gru_ih = nn.Linear(net.gru.input_size, 3 * net.rnn_size)
+            gru_hh = nn.Linear(net.rnn_size, 3 * net.rnn_size)
+            for ours, w, b in ((gru_ih, net.gru.weight_ih, net.gru.bias_ih), (gru_hh, net.gru.weight_hh, net.gru.bias_hh)):
                 ours.weight.copy_(w), ours.bias.copy_(b)
+            matmul = Bf16Linear if dtype == torch.bfloat16 else (lambda linear: linear.to(dtype))
+            self.fc, self.gru_ih, self.gru_hh = matmul(copy.deepcopy(net.fc)), matmul(gru_ih), matmul(gru_hh)
             self.value = copy.deepcopy(net.value).float()
             self.logits = copy.deepcopy(net.logits).float()
         self.requires_grad_(False)

@@ -62,3 +62,32 @@ def test_written_out_attention_equals_sdpa_when_nothing_is_dropped():
     mask[:, :3] = mask[:, :3] & (torch.arange(17)[:, None] < 3)  # queries past 3 may not see the first 3 keys
     masked = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
     torch.testing.assert_close(attention_with_dropout(q, k, v, mask, 1e-9), masked, rtol=1e-5, atol=1e-6)
+
+
+def test_the_packed_bf16_linear_gives_the_plain_bf16_calls_bits_and_survives_copies():
+    """hardware.packed.Bf16Linear (the serving copy's and the expert's fast path's Linears) runs oneDNN's
+    packed-weight kernel where torch has it; it must give exactly what F.linear gives on the bf16 weight
+    at every row count, for strided inputs too, and a deep copy or a pickle must pack its weight again."""
+    import copy
+    import pickle
+
+    from hardware import native_cpu_bf16
+    from hardware.packed import Bf16Linear, packed_weights
+
+    g = torch.Generator().manual_seed(0)
+    for n_in, n_out in [(128, 384), (2304, 512), (139, 128)]:
+        plain = torch.nn.Linear(n_in, n_out)
+        with torch.no_grad():
+            plain.weight.normal_(generator=g), plain.bias.normal_(generator=g)
+        fast = Bf16Linear(plain)
+        weight, bias = plain.weight.detach().bfloat16(), plain.bias.detach().bfloat16()
+        with torch.inference_mode():
+            for rows in (1, 3, 16, 176, 704):
+                x = torch.randn(rows, n_in, generator=g)
+                assert torch.equal(fast(x), F.linear(x.bfloat16(), weight, bias)), (n_in, n_out, rows)
+            strided = torch.randn(2, 5, 2 * n_in, generator=g)[..., :n_in]
+            assert torch.equal(fast(strided), F.linear(strided.bfloat16(), weight, bias))
+            for twin in (copy.deepcopy(fast), pickle.loads(pickle.dumps(fast))):
+                assert (twin.packed is None) == (fast.packed is None) and torch.equal(twin(x), fast(x))
+        if native_cpu_bf16()[0]:  # where bf16 is native, the packed kernel is the one that runs
+            assert fast.packed is not None and len(packed_weights(fast)) == 1 and packed_weights(fast)[0] is fast.packed
