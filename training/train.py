@@ -352,19 +352,40 @@ def load_model(path: Path, device: str = "cpu") -> tuple[DecisionTransformer, Tr
 
 _LOADED: dict[tuple, tuple[DecisionTransformer, TrainConfig]] = {}
 _LOADED_MAX = 8
+_LOADED_LOCK = threading.Lock()  # guards _LOADED and _LOADING
+_LOADING: dict[tuple, threading.Lock] = {}  # a key being loaded -> the lock its loader holds
 
 
 def load_model_cached(path: Path) -> tuple[DecisionTransformer, TrainConfig]:
     """``load_model`` once per checkpoint file version in this process (sessions and evaluation
-    workers build many players from one model). The model is in eval mode and must not be trained."""
+    workers build many players from one model). The model is in eval mode and must not be trained.
+
+    Callers at once (the server creates sessions on several threads) get the one object: each
+    caller that came while it loaded waits for that load. Sessions batch their steps per model
+    object (``services.sessions``): 8 sessions opened at once had loaded 8 copies and never shared
+    a forward pass (measured: batches of 1.0 on average under 8 stream clients, 294 steps/s,
+    against 2.6-3.1 and 437-513 steps/s once the model was loaded)."""
     path = Path(path).resolve()
     st = path.stat()
     key = (str(path), st.st_mtime_ns, st.st_size)
-    if key not in _LOADED:
-        if len(_LOADED) >= _LOADED_MAX:
-            _LOADED.pop(next(iter(_LOADED)))
-        _LOADED[key] = load_model(path)
-    return _LOADED[key]
+    with _LOADED_LOCK:
+        if key in _LOADED:
+            return _LOADED[key]
+        loading = _LOADING.setdefault(key, threading.Lock())
+    with loading:  # one load per key; the others wait for it here
+        with _LOADED_LOCK:
+            if key in _LOADED:
+                return _LOADED[key]
+        try:
+            loaded = load_model(path)
+            with _LOADED_LOCK:
+                if len(_LOADED) >= _LOADED_MAX:
+                    _LOADED.pop(next(iter(_LOADED)))
+                _LOADED[key] = loaded
+        finally:
+            with _LOADED_LOCK:
+                _LOADING.pop(key, None)
+        return loaded
 
 
 def _summary_writer(out: Path):

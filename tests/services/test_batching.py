@@ -82,6 +82,33 @@ def test_batched_and_unbatched_steps_choose_the_same_actions(home, tmp_path, pol
     assert len(np.unique(played[True].reshape(-1, 4), axis=0)) > 1, "the sessions play more than one action"
 
 
+def test_sessions_opened_at_once_share_one_model_and_so_their_forward_passes(home, tmp_path, policy_registry):
+    """Sessions batch per model object; sessions opened on several threads at once (the server's
+    threadpool) had each loaded their own copy of a model not loaded before, and never shared a pass."""
+    from services.catalog import Catalog
+    from services.sessions import Sessions
+    from services.store import Store
+
+    name = "tiny-msat-opened-at-once"  # a checkpoint path that nothing in this process has loaded yet
+    Catalog(home).import_run(home.parent / "run", name)
+    sessions = Sessions(Catalog(home, policy_registry), Store(tmp_path / "s.db"), ttl_s=600, max_sessions=8, batch_wait_s=0.5)
+    opened_at_once = threading.Barrier(6)
+    ids: list[str] = []
+
+    def open_one(seed: int) -> None:
+        opened_at_once.wait()
+        ids.append(sessions.open(name, greedy=False, seed=seed, target_rtg=4.0).id)
+
+    threads = [threading.Thread(target=open_one, args=(k,)) for k in range(6)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert len(ids) == 6 and len({id(sessions.get(sid).policy.model) for sid in ids}) == 1
+    _play(sessions, ids, together=True)
+    assert sessions.batching_counts()["largest"] == 6, sessions.batching_counts()
+
+
 def test_clients_stepping_together_split_evenly_over_the_batches_that_may_run_at_once():
     """With room for two batches side by side, four clients stepping together make two batches of
     two that run at the same time (each batch waits at a barrier for the other, so one batch of
