@@ -253,7 +253,7 @@ def _run_on_ray(config, spec, dataset, progress, commit, on_progress, stop, rema
 
     def start(st: _WorkerState) -> None:
         st.base = st.committed
-        st.actor = RemoteWorker.remote(*worker_args(config, spec_ref, st.index, st.incarnation, st.quota - st.committed))
+        st.actor = RemoteWorker.remote(*worker_args(config, spec_ref, st.index, st.incarnation, st.quota - st.committed), pin_core=True)
         st.pid_ref, st.node_ref = st.actor.pid.remote(), st.actor.node_id.remote()
         in_flight[st.actor.run_chunk.remote(config.chunk_steps)] = st
 

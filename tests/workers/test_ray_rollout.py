@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
@@ -38,9 +39,22 @@ def test_same_seed_and_greedy_policy_give_the_same_episodes(tmp_path, policy_reg
     reg = PolicyRegistry(policy_registry)
     common = dict(steps=300, policy="tiny-expert", workers=2, envs_per_worker=2, seed=5,
                   mixing=ActionMixing(greedy=True), shard_steps=100)
-    a = roll_out(RolloutConfig(out=tmp_path / "a", **common), registry=reg)
+    pinned: dict[int, set] = {}  # worker -> the cores of the actor and of each of its engines (child processes)
+
+    def cores_of(progress) -> None:
+        import psutil
+
+        for w, pid in progress.worker_pids.items():
+            with contextlib.suppress(psutil.Error):
+                actor = psutil.Process(pid)
+                pinned.setdefault(w, set()).update(tuple(p.cpu_affinity()) for p in (actor, *actor.children(recursive=True)))
+
+    a = roll_out(RolloutConfig(out=tmp_path / "a", **common), registry=reg, on_progress=cores_of)
     b = roll_out(RolloutConfig(out=tmp_path / "b", **common), registry=reg)
     assert a.steps >= 300 and a.shards >= 2 and a.restarts == 0
+    # each actor and its engines on one core of their own (workers.rollout_worker.claim_a_core)
+    assert sorted(pinned) == [0, 1] and all(len(cores) == 1 and len(next(iter(cores))) == 1 for cores in pinned.values()), pinned
+    assert pinned[0] != pinned[1], pinned
     assert (b.steps, b.episodes, b.shards) == (a.steps, a.episodes, a.shards)
     ea, eb = _episodes(tmp_path / "a"), _episodes(tmp_path / "b")
     assert ea.keys() == eb.keys() and len(ea) == a.episodes

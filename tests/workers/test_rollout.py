@@ -65,3 +65,41 @@ def test_bad_rollout_arguments(tmp_path):
     run_cli("rollout", "--workers", 0, "--steps", 30, "--out", tmp_path / "once")
     proc = run_cli("rollout", "--workers", 0, "--steps", 30, "--out", tmp_path / "once", check=False)
     assert proc.returncode == 1 and "a dataset already exists" in proc.stderr
+
+
+def _claim_and_hold(directory, claimed, all_claimed) -> None:
+    import os
+
+    from workers.rollout_worker import claim_a_core
+
+    core = claim_a_core(directory)
+    claimed.put((core, sorted(os.sched_getaffinity(0))))
+    all_claimed.wait()  # hold the claim until every process has made its own
+
+
+def test_rollout_actors_claim_the_cores_evenly_and_a_dead_ones_core_is_free_again(tmp_path):
+    """workers.rollout_worker.claim_a_core: processes that claim at once spread evenly over the cores
+    they may use, each pinned to its own; the claims of processes that have ended are free again."""
+    import fcntl
+    import multiprocessing as mp
+    import os
+    from collections import Counter
+
+    cores = sorted(os.sched_getaffinity(0))
+    assert len(cores) >= 2, "the claims spread actors over cores: this test needs two"
+    ctx = mp.get_context("spawn")
+    n = 2 * len(cores)
+    claimed, all_claimed = ctx.Queue(), ctx.Barrier(n)
+    procs = [ctx.Process(target=_claim_and_hold, args=(tmp_path, claimed, all_claimed)) for _ in range(n)]
+    for p in procs:
+        p.start()
+    got = [claimed.get(timeout=60) for _ in procs]
+    for p in procs:
+        p.join(timeout=60)
+    assert all(core is not None and affinity == [core] for core, affinity in got), got
+    assert Counter(core for core, _ in got) == {core: 2 for core in cores}, got
+    claims = sorted(tmp_path.iterdir())
+    assert len(claims) == n
+    for path in claims:  # the processes have ended: every claim is free to take again
+        with open(path) as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
