@@ -5,8 +5,8 @@ Factory's own sampler, in one run on the same cores, so the ratios compare.
                                        [--inference exact,fast] [--fast-envs 16] [--sf-seconds 40]
 
 Figures, each in steady state (start-up excluded):
-* raw env steps/s: W processes stepping random actions (no policy, no writing), measured before
-  and after the rollouts; the ratios use their mean. Once with 1 env per process (the ratios'
+* raw env steps/s: W processes stepping random actions (no policy, no writing), each on a core of
+  its own as the rollout's actors are, measured before and after the rollouts; the ratios use their mean. Once with 1 env per process (the ratios'
   reference) and once with E envs stepped round-robin, as an actor steps them (more engines per
   core cost more per step: their caches compete);
 * rollout steps/s: `roll_out` (W Ray actors x E envs, one batched policy call per step, zstd-3
@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import logging
 import multiprocessing as mp
+import shutil
 import tempfile
 import threading
 import time
@@ -44,10 +45,13 @@ import psutil
 POLICY_FLOP_PER_STEP = 21.3e6  # conv 15.5M + fc 2.4M + GRU 3.1M + heads, multiply-adds x 2
 
 
-def _raw_worker(seconds: float, seed: int, envs: int, out) -> None:
-    """Random actions on ``envs`` engines stepped round-robin in one process, as a rollout actor steps its envs."""
+def _raw_worker(seconds: float, seed: int, envs: int, claims: str, out) -> None:
+    """Random actions on ``envs`` engines stepped round-robin in one process, as a rollout actor steps its
+    envs: on a core of its own, with its engines, as an actor claims one (``claims``: this run's claims)."""
     from workers.doom import ACTION_NVEC, DeadlyCorridor
+    from workers.rollout_worker import claim_a_core
 
+    claim_a_core(Path(claims))
     games = [DeadlyCorridor() for _ in range(envs)]
     rng = np.random.default_rng(seed)
     for i, env in enumerate(games):
@@ -72,12 +76,14 @@ def _raw_worker(seconds: float, seed: int, envs: int, out) -> None:
 
 def raw_env_steps_per_second(processes: int, seconds: float, envs: int = 1) -> float:
     q = mp.Queue()
-    procs = [mp.Process(target=_raw_worker, args=(seconds, i, envs, q)) for i in range(processes)]
+    claims = tempfile.mkdtemp(prefix="raw-claims-")
+    procs = [mp.Process(target=_raw_worker, args=(seconds, i, envs, claims, q)) for i in range(processes)]
     for p in procs:
         p.start()
     rates = [q.get() for _ in procs]
     for p in procs:
         p.join()
+    shutil.rmtree(claims, ignore_errors=True)
     return sum(rates)
 
 
@@ -288,7 +294,7 @@ def main() -> None:
     # core-ms per step, the W cores busy: the engines stepped as an actor steps them, the policy at the peak, the writing
     ceiling = W / (W / raw_e + (policy_ms + write_ms) / 1e3)
     print(f"# rollout benchmark: {cpu_model()}, {psutil.cpu_count()} cores ({why}); {W} workers x {E} envs, policy {args.policy}")
-    print(f"raw env steps/s ({W} processes x 1 env, random actions, no policy, no writing)   {raw:8.0f}   "
+    print(f"raw env steps/s ({W} processes x 1 env, a core each, random actions, no policy, no writing) {raw:8.0f}   "
           f"(before {raw_before:.0f}, after {raw_after:.0f}): the ratios' reference")
     print(f"raw env steps/s ({W} processes x {E} envs round-robin, as an actor steps them)       {raw_e:8.0f}   "
           f"(before {raw_e_before:.0f}, after {raw_e_after:.0f}), ratio to raw {raw_e / raw:.2f}")

@@ -57,11 +57,15 @@ def claim_a_core(directory: Path = CORE_CLAIMS) -> int | None:
     engines on a core of their own took 8-22% more steps/s than free to move (2 actors x 16 envs, fast:
     1,563-1,776 -> 1,914-1,920; x 8, exact: 1,235-1,282 -> 1,331-1,483; cores busy 94-96% -> 99%; four
     alternating runs on one Sapphire Rapids machine): an actor waits for each engine's step, which then
-    runs on its core, not wherever the other actor's policy pass leaves room."""
+    runs on its core, not wherever the other actor's policy pass leaves room.
+
+    Not in a container whose CPU quota is below the cores it may run on (Kubernetes without a
+    cpuset): those cores are shared with processes that see none of these claims."""
     if not hasattr(os, "sched_setaffinity"):
         return None
     cpus = sorted(os.sched_getaffinity(0))
-    if len(cpus) < 2:
+    quota = cpu_quota()
+    if len(cpus) < 2 or (quota is not None and quota < len(cpus)):
         return None
     try:
         directory.mkdir(exist_ok=True)
@@ -82,6 +86,22 @@ def claim_a_core(directory: Path = CORE_CLAIMS) -> int | None:
             os.sched_setaffinity(0, {cpu})
             return cpu
     return None
+
+
+def cpu_quota(cgroup: Path = Path("/sys/fs/cgroup")) -> float | None:
+    """This process's CFS CPU quota in cores (cgroup v2 ``cpu.max``, or v1 ``cpu/cpu.cfs_quota_us``), None if none."""
+    try:
+        quota, period = (cgroup / "cpu.max").read_text().split()[:2]
+    except (OSError, ValueError):
+        try:
+            quota = (cgroup / "cpu" / "cpu.cfs_quota_us").read_text().strip()
+            period = (cgroup / "cpu" / "cpu.cfs_period_us").read_text().strip()
+        except OSError:
+            return None
+    try:
+        return None if quota == "max" or int(quota) < 0 else int(quota) / int(period)
+    except ValueError:
+        return None
 
 
 def stream_of(worker_index: int, incarnation: int) -> int:

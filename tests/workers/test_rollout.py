@@ -103,3 +103,21 @@ def test_rollout_actors_claim_the_cores_evenly_and_a_dead_ones_core_is_free_agai
     for path in claims:  # the processes have ended: every claim is free to take again
         with open(path) as fh:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
+def test_the_cpu_quota_is_read_from_cgroup_v2_and_v1(tmp_path):
+    """claim_a_core pins nothing where a container's CPU quota is below its cores (shared with others)."""
+    from workers.rollout_worker import cpu_quota
+
+    assert cpu_quota(tmp_path) is None  # no cgroup files: no quota
+    (tmp_path / "cpu.max").write_text("max 100000\n")
+    assert cpu_quota(tmp_path) is None
+    (tmp_path / "cpu.max").write_text("150000 100000\n")
+    assert cpu_quota(tmp_path) == 1.5
+    v1 = tmp_path / "v1"
+    (v1 / "cpu").mkdir(parents=True)
+    (v1 / "cpu" / "cpu.cfs_quota_us").write_text("-1\n")
+    (v1 / "cpu" / "cpu.cfs_period_us").write_text("100000\n")
+    assert cpu_quota(v1) is None
+    (v1 / "cpu" / "cpu.cfs_quota_us").write_text("400000\n")
+    assert cpu_quota(v1) == 4.0
