@@ -49,7 +49,7 @@ def _raw_worker(seconds: float, seed: int, envs: int, claims: str, out) -> None:
     """Random actions on ``envs`` engines stepped round-robin in one process, as a rollout actor steps its
     envs: on a core of its own, with its engines, as an actor claims one (``claims``: this run's claims)."""
     from workers.doom import ACTION_NVEC, DeadlyCorridor
-    from workers.rollout_worker import claim_a_core
+    from workers.cores import claim_a_core
 
     claim_a_core(Path(claims))
     games = [DeadlyCorridor() for _ in range(envs)]

@@ -13,6 +13,7 @@ from typing import Callable
 
 import numpy as np
 
+from workers.cores import claim_a_core
 from workers.episodes import BatchedEpisodes, BatchedPolicy, episode_seed
 
 
@@ -88,6 +89,9 @@ def _play_slice(make_policy: Callable[[int, int], BatchedPolicy], worker: int, i
                 record: int = 0):
     import torch
 
+    # a process of the pool, of its own: it and its engines on a core of their own (80 expert episodes on
+    # 2 workers: 5.74 and 5.16 s against 6.37 and 5.81 free to move; a DT's 24: 3-5% less)
+    claim_a_core()
     torch.set_num_threads(1)
     policy = make_policy(min(num_envs, len(indices)), worker)
     return policy.policy_id, _play(policy, indices, seed, num_envs, record)

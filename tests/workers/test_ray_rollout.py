@@ -52,7 +52,7 @@ def test_same_seed_and_greedy_policy_give_the_same_episodes(tmp_path, policy_reg
     a = roll_out(RolloutConfig(out=tmp_path / "a", **common), registry=reg, on_progress=cores_of)
     b = roll_out(RolloutConfig(out=tmp_path / "b", **common), registry=reg)
     assert a.steps >= 300 and a.shards >= 2 and a.restarts == 0
-    # each actor and its engines on one core of their own (workers.rollout_worker.claim_a_core)
+    # each actor and its engines on one core of their own (workers.cores.claim_a_core)
     assert sorted(pinned) == [0, 1] and all(len(cores) == 1 and len(next(iter(cores))) == 1 for cores in pinned.values()), pinned
     assert pinned[0] != pinned[1], pinned
     assert (b.steps, b.episodes, b.shards) == (a.steps, a.episodes, a.shards)

@@ -70,7 +70,7 @@ def test_bad_rollout_arguments(tmp_path):
 def _claim_and_hold(directory, claimed, all_claimed) -> None:
     import os
 
-    from workers.rollout_worker import claim_a_core
+    from workers.cores import claim_a_core
 
     core = claim_a_core(directory)
     claimed.put((core, sorted(os.sched_getaffinity(0))))
@@ -78,7 +78,7 @@ def _claim_and_hold(directory, claimed, all_claimed) -> None:
 
 
 def test_rollout_actors_claim_the_cores_evenly_and_a_dead_ones_core_is_free_again(tmp_path):
-    """workers.rollout_worker.claim_a_core: processes that claim at once spread evenly over the cores
+    """workers.cores.claim_a_core: processes that claim at once spread evenly over the cores
     they may use, each pinned to its own; the claims of processes that have ended are free again."""
     import fcntl
     import multiprocessing as mp
@@ -107,7 +107,7 @@ def test_rollout_actors_claim_the_cores_evenly_and_a_dead_ones_core_is_free_agai
 
 def test_the_cpu_quota_is_read_from_cgroup_v2_and_v1(tmp_path):
     """claim_a_core pins nothing where a container's CPU quota is below its cores (shared with others)."""
-    from workers.rollout_worker import cpu_quota
+    from workers.cores import cpu_quota
 
     assert cpu_quota(tmp_path) is None  # no cgroup files: no quota
     (tmp_path / "cpu.max").write_text("max 100000\n")
