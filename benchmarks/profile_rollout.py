@@ -114,7 +114,7 @@ def _profile_process(index: int, policy: str, envs: int, steps: int, warmup: int
     reg = PolicyRegistry()
     spec = PolicySpec(policy, reg.policy_bytes(policy), reg.card(policy)["sha256"], inference=resolve_inference(inference))
     with tempfile.TemporaryDirectory() as tmp:
-        worker = RolloutWorker(tmp, index, 0, spec, envs, 0, 10**9, codec, None, 20_000)
+        worker = RolloutWorker(tmp, index, 0, spec, envs, 0, 10**9, codec, None, 20_000, pin_core=True)  # as a Ray actor: a core of its own
         timers = Timers()
         _instrument(worker, timers)
         worker.run_chunk(max(1, warmup // envs))
