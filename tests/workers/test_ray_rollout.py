@@ -23,8 +23,15 @@ from shard_files import committed, stream_of, worker_of  # tests/workers: the sh
 
 
 @pytest.fixture(scope="module", autouse=True)
-def embedded_ray():
-    ray.init(num_cpus=2, object_store_memory=128 * 1024**2, include_dashboard=False, log_to_driver=False)
+def embedded_ray(machine_cpus):
+    # Ray's processes (its workers, the actors) may use the machine's cores, not only this test worker's
+    # share of them (tests/conftest.py): the actors claim one each (workers.cores.claim_a_core)
+    own = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, machine_cpus)
+    try:
+        ray.init(num_cpus=2, object_store_memory=128 * 1024**2, include_dashboard=False, log_to_driver=False)
+    finally:
+        os.sched_setaffinity(0, own)
     yield
     ray.shutdown()
 

@@ -67,30 +67,30 @@ def test_bad_rollout_arguments(tmp_path):
     assert proc.returncode == 1 and "a dataset already exists" in proc.stderr
 
 
-def _claim_and_hold(directory, claimed, all_claimed) -> None:
+def _claim_and_hold(directory, cpus, claimed, all_claimed) -> None:
     import os
 
     from workers.cores import claim_a_core
 
+    os.sched_setaffinity(0, cpus)  # the machine's cores, not the test worker's share of them (tests/conftest.py)
     core = claim_a_core(directory)
     claimed.put((core, sorted(os.sched_getaffinity(0))))
     all_claimed.wait()  # hold the claim until every process has made its own
 
 
-def test_rollout_actors_claim_the_cores_evenly_and_a_dead_ones_core_is_free_again(tmp_path):
+def test_rollout_actors_claim_the_cores_evenly_and_a_dead_ones_core_is_free_again(tmp_path, machine_cpus):
     """workers.cores.claim_a_core: processes that claim at once spread evenly over the cores
     they may use, each pinned to its own; the claims of processes that have ended are free again."""
     import fcntl
     import multiprocessing as mp
-    import os
     from collections import Counter
 
-    cores = sorted(os.sched_getaffinity(0))
+    cores = sorted(machine_cpus)
     assert len(cores) >= 2, "the claims spread actors over cores: this test needs two"
     ctx = mp.get_context("spawn")
     n = 2 * len(cores)
     claimed, all_claimed = ctx.Queue(), ctx.Barrier(n)
-    procs = [ctx.Process(target=_claim_and_hold, args=(tmp_path, claimed, all_claimed)) for _ in range(n)]
+    procs = [ctx.Process(target=_claim_and_hold, args=(tmp_path, cores, claimed, all_claimed)) for _ in range(n)]
     for p in procs:
         p.start()
     got = [claimed.get(timeout=60) for _ in procs]
