@@ -25,6 +25,7 @@ import math
 import signal
 import threading
 import time
+import weakref
 from pathlib import Path
 from typing import Callable
 
@@ -350,9 +351,11 @@ def load_model(path: Path, device: str = "cpu") -> tuple[DecisionTransformer, Tr
     return model, config
 
 
-_LOADED: dict[tuple, tuple[DecisionTransformer, TrainConfig]] = {}
+_LOADED: dict[tuple, tuple[DecisionTransformer, TrainConfig]] = {}  # the last _LOADED_MAX used, oldest first
 _LOADED_MAX = 8
-_LOADED_LOCK = threading.Lock()  # guards _LOADED and _LOADING
+_IN_USE: "weakref.WeakValueDictionary[tuple, DecisionTransformer]" = weakref.WeakValueDictionary()  # every loaded model alive
+_CONFIG_OF: "weakref.WeakKeyDictionary[DecisionTransformer, TrainConfig]" = weakref.WeakKeyDictionary()
+_LOADED_LOCK = threading.Lock()  # guards the four
 _LOADING: dict[tuple, threading.Lock] = {}  # a key being loaded -> the lock its loader holds
 
 
@@ -360,32 +363,43 @@ def load_model_cached(path: Path) -> tuple[DecisionTransformer, TrainConfig]:
     """``load_model`` once per checkpoint file version in this process (sessions and evaluation
     workers build many players from one model). The model is in eval mode and must not be trained.
 
-    Callers at once (the server creates sessions on several threads) get the one object: each
-    caller that came while it loaded waits for that load. Sessions batch their steps per model
-    object (``services.sessions``): 8 sessions opened at once had loaded 8 copies and never shared
-    a forward pass (measured: batches of 1.0 on average under 8 stream clients, 294 steps/s,
-    against 2.6-3.1 and 437-513 steps/s once the model was loaded)."""
+    Sessions batch their steps per model object (``services.sessions``), so a checkpoint gives the
+    one object for as long as anything holds it: callers at once (the server creates sessions on
+    several threads) wait for the one load in flight (8 sessions opened at once had loaded 8 copies
+    and never shared a forward pass: batches of 1.0 on average under 8 stream clients, 294 steps/s,
+    against 2.9-3.0 and 404-450 steps/s with one load), and a model that dropped out of the last
+    ``_LOADED_MAX`` used while sessions still hold it is found again, not loaded a second time."""
     path = Path(path).resolve()
     st = path.stat()
     key = (str(path), st.st_mtime_ns, st.st_size)
     with _LOADED_LOCK:
-        if key in _LOADED:
-            return _LOADED[key]
+        if (hit := _cached(key)) is not None:
+            return hit
         loading = _LOADING.setdefault(key, threading.Lock())
     with loading:  # one load per key; the others wait for it here
         with _LOADED_LOCK:
-            if key in _LOADED:
-                return _LOADED[key]
+            if (hit := _cached(key)) is not None:
+                return hit
         try:
-            loaded = load_model(path)
+            model, config = load_model(path)
             with _LOADED_LOCK:
-                if len(_LOADED) >= _LOADED_MAX:
-                    _LOADED.pop(next(iter(_LOADED)))
-                _LOADED[key] = loaded
+                _IN_USE[key], _CONFIG_OF[model] = model, config
+                return _cached(key)
         finally:
             with _LOADED_LOCK:
                 _LOADING.pop(key, None)
-        return loaded
+
+
+def _cached(key: tuple) -> tuple[DecisionTransformer, TrainConfig] | None:
+    """The cached (model, config) of ``key``, now the most recently used; None if no such model is alive (lock held)."""
+    hit = _LOADED.pop(key, None)
+    if hit is None and (model := _IN_USE.get(key)) is not None:
+        hit = (model, _CONFIG_OF[model])
+    if hit is not None:
+        _LOADED[key] = hit
+        while len(_LOADED) > _LOADED_MAX:
+            _LOADED.pop(next(iter(_LOADED)))
+    return hit
 
 
 def _summary_writer(out: Path):

@@ -146,3 +146,30 @@ def test_sigterm_checkpoints_and_resume_finishes_the_same_run(expert_data, tmp_p
     wa, wb = _weights(tmp_path / "straight" / "model.pt"), _weights(out / "model.pt")
     for name in wa:
         torch.testing.assert_close(wb[name], wa[name], rtol=1e-4, atol=1e-5, msg=name)
+
+
+def test_a_checkpoint_gives_one_model_object_while_it_is_in_use(tmp_path):
+    """load_model_cached: past its last 8 used, a model that something still holds (a session) is the
+    same object again (sessions batch per model object); one that nothing holds is loaded anew."""
+    import gc
+    import weakref
+
+    from training.models import DecisionTransformer
+    from training.train import _LOADED_MAX, config_to_json, load_model_cached
+
+    config = preset_config("tiny", variant="msat")
+    model = DecisionTransformer(config.model)
+    paths = []
+    for k in range(_LOADED_MAX + 2):
+        paths.append(tmp_path / f"m{k}" / "model.pt")
+        paths[-1].parent.mkdir()
+        torch.save({"model": model.state_dict(), "config": json.dumps(config_to_json(config))}, paths[-1])
+    held, _ = load_model_cached(paths[0])
+    forgotten = weakref.ref(load_model_cached(paths[1])[0])
+    for path in paths[2:]:  # _LOADED_MAX more: both first ones drop out of the most recently used
+        load_model_cached(path)
+    gc.collect()
+    assert load_model_cached(paths[0])[0] is held  # still held: the same object, not a second copy
+    assert forgotten() is None  # held by nothing: not kept alive by the cache
+    again, cfg = load_model_cached(paths[1])
+    assert cfg.model == config.model and again is load_model_cached(paths[1])[0]
