@@ -6,9 +6,9 @@ Factory's own sampler, in one run on the same cores, so the ratios compare.
 
 Figures, each in steady state (start-up excluded):
 * raw env steps/s: W processes stepping random actions (no policy, no writing), each on a core of
-  its own as the rollout's actors are, measured before and after the rollouts; the ratios use their mean. Once with 1 env per process (the ratios'
-  reference) and once with E envs stepped round-robin, as an actor steps them (more engines per
-  core cost more per step: their caches compete);
+  its own as the rollout's actors are, measured before and after the rollouts; the ratios use their
+  mean. Once with 1 env per process (the ratios' reference) and once with E envs stepped
+  round-robin, as an actor steps them (more engines per core cost more per step: their caches compete);
 * rollout steps/s: `roll_out` (W Ray actors x E envs, one batched policy call per step, zstd-3
   shards) in each inference mode, and the fast one again with ``--fast-envs`` envs per worker,
   between the progress reports at 20% and at 90% of the steps (Ray is started once, before, and not
@@ -48,8 +48,8 @@ POLICY_FLOP_PER_STEP = 21.3e6  # conv 15.5M + fc 2.4M + GRU 3.1M + heads, multip
 def _raw_worker(seconds: float, seed: int, envs: int, claims: str, out) -> None:
     """Random actions on ``envs`` engines stepped round-robin in one process, as a rollout actor steps its
     envs: on a core of its own, with its engines, as an actor claims one (``claims``: this run's claims)."""
-    from workers.doom import ACTION_NVEC, DeadlyCorridor
     from workers.cores import claim_a_core
+    from workers.doom import ACTION_NVEC, DeadlyCorridor
 
     claim_a_core(Path(claims))
     games = [DeadlyCorridor() for _ in range(envs)]

@@ -244,9 +244,6 @@ def _through_trace(net: DecisionTransformer, pass_: Callable, args: tuple) -> to
     return trace.graph(*args, *_packed_weights(net)) if trace.exact[B] else pass_(net, *args)
 
 
-
-
-
 def last_step_logits(net: DecisionTransformer, rtg: torch.Tensor, actions: torch.Tensor, timesteps: torch.Tensor,
                      states: torch.Tensor) -> torch.Tensor:
     """``net(rtg, None, actions, timesteps, inference=True, states=states, last_step_only=True)``: (b, 1, heads);

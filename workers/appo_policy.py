@@ -114,7 +114,7 @@ class FastAppoPolicyNet(nn.Module):
       the input itself channels-last cost more than it saved), and they and the Linear's and GRU's
       matmul weights cast once to ``dtype`` (bf16 where the CPU runs it natively: oneDNN's AMX
       kernels, the matmul weights prepacked for them, :class:`hardware.packed.Bf16Linear`, which
-      gives the plain bf16 call's bits in 55-60% of its time at 16 envs; fp32 elsewhere);
+      gives the plain bf16 call's bits in about half its time at 16 envs; fp32 elsewhere);
     * the GRU's gates, its hidden state and the heads in fp32, so rounding does not pile up along
       an episode.
     """
