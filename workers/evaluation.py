@@ -89,9 +89,6 @@ def _play_slice(make_policy: Callable[[int, int], BatchedPolicy], worker: int, i
                 record: int = 0):
     import torch
 
-    # a process of the pool, of its own: it and its engines on a core of their own (80 expert episodes on
-    # 2 workers: 5.74 and 5.16 s against 6.37 and 5.81 free to move; a DT's 24: 3-5% less)
-    claim_a_core()
     torch.set_num_threads(1)
     policy = make_policy(min(num_envs, len(indices)), worker)
     return policy.policy_id, _play(policy, indices, seed, num_envs, record)
@@ -113,7 +110,9 @@ def evaluate_parallel(
     if workers == 1:
         return evaluate(make_policy(num_envs, 0), episodes, seed, num_envs, record)
     slices = [list(range(w, episodes, workers)) for w in range(workers)]
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    # each process of the pool, once, before its engines start: it and they on a core of their own (80 expert
+    # episodes on 2 workers: 5.74 and 5.16 s against 6.37 and 5.81 free to move; a DT's 24: 3-5% less)
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=claim_a_core) as pool:
         parts = list(pool.map(_play_slice, [make_policy] * workers, range(workers), slices, [seed] * workers, [num_envs] * workers,
                               [record] * workers))
     return _result(parts[0][0], episodes, seed, [row for _, rows in parts for row in rows])

@@ -95,8 +95,8 @@ class RolloutWorker:
     ):
         import torch
 
-        # pin_core: a Ray actor, a process of its own (in the caller's process, a rollout leaves its affinity alone)
-        self.core = claim_a_core() if pin_core else None  # before the engines start: they inherit it
+        if pin_core:  # a Ray actor, a process of its own (in the caller's process, a rollout leaves its affinity alone)
+            claim_a_core()  # before the engines start: they inherit it
         torch.set_num_threads(1)  # one core per worker; the envs are stepped in this thread too
         self.directory = Path(directory)
         self.stream = stream_of(worker_index, incarnation)
