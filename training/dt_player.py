@@ -32,7 +32,6 @@ import dataclasses
 import threading
 import warnings
 import weakref
-from collections import deque
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -271,13 +270,63 @@ def _rows_by_length(lengths: Sequence[int]) -> dict[int, list[int]]:
     return rows
 
 
-def _stacked_contexts(entries: Sequence[tuple["DecisionTransformerPolicy", int]]):
-    """(player, env index) pairs of one context length -> the forward pass's inputs: returns-to-go
-    (b, L, 1), state embeddings (b, L, C), actions (b, L, 4) and the first timesteps (b, 1)."""
-    rtg = torch.tensor(np.array([list(p._rtg[i]) for p, i in entries]), dtype=torch.float32)[..., None]
-    states = torch.stack([torch.stack(list(p._states[i])) for p, i in entries])
-    a = torch.from_numpy(np.stack([np.stack(p._actions[i]) for p, i in entries]))
-    t = torch.tensor([[p._t[i][0]] for p, i in entries], dtype=torch.int64)
+class ContextWindow:
+    """One environment's context: the last ``K`` steps' state embeddings, actions, returns-to-go and
+    timesteps, in buffers of ``2K`` rows, so the window is always one contiguous slice of each.
+
+    A step writes one row; when the rows run out, the last ``K - 1`` move to the front (once every
+    ``K + 1`` steps). A forward pass then reads views of the window, where stacking ``K`` separate
+    rows had cost ~0.1 ms of a one-session step (measured in the server's step)."""
+
+    def __init__(self, K: int):
+        self.K = K
+        self.end = 0  # rows [end - len, end) are the window
+        self.len = 0
+        self.states: torch.Tensor | None = None  # (2K, C), allocated at the first step in the embeddings' dtype
+        self.actions = torch.zeros(2 * K, len(ACTION_NVEC), dtype=torch.int64)  # the last step's: a placeholder, then the choice
+        self.rtg = torch.zeros(2 * K, dtype=torch.float32)
+        self.timesteps = torch.zeros(2 * K, dtype=torch.int64)
+
+    def clear(self) -> None:
+        self.end = self.len = 0
+
+    def push(self, embedded: torch.Tensor, rtg: float, timestep: int) -> None:
+        """Open the step being chosen: its state embedding (C,), return-to-go and timestep, and a placeholder action."""
+        if self.states is None:
+            self.states = torch.empty(2 * self.K, embedded.shape[-1], dtype=embedded.dtype)
+        assert self.states.dtype == embedded.dtype, f"embeddings of one context in one dtype, got {embedded.dtype} after {self.states.dtype}"
+        if self.end == 2 * self.K:
+            keep = slice(self.end - self.K + 1, self.end)
+            for buf in (self.states, self.actions, self.rtg, self.timesteps):
+                buf[: self.K - 1] = buf[keep].clone()
+            self.end = self.K - 1
+        j = self.end
+        self.states[j] = embedded
+        self.actions[j] = 0
+        self.rtg[j] = rtg
+        self.timesteps[j] = timestep
+        self.end += 1
+        self.len = min(self.len + 1, self.K)
+
+    def window(self) -> slice:
+        return slice(self.end - self.len, self.end)
+
+    def choose(self, action: np.ndarray) -> None:
+        """The action chosen for the step being chosen."""
+        self.actions[self.end - 1] = torch.from_numpy(np.asarray(action, np.int64))
+
+
+def _stacked_contexts(windows: Sequence[ContextWindow]):
+    """Context windows of one length -> the forward pass's inputs: returns-to-go (b, L, 1), state
+    embeddings (b, L, C), actions (b, L, 4) and the first timesteps (b, 1); one window's are views."""
+    w = windows[0].window()
+    if len(windows) == 1:
+        c = windows[0]
+        return c.rtg[w][None, :, None], c.states[w][None], c.actions[w][None], c.timesteps[w.start:w.start + 1][None]
+    rtg = torch.stack([c.rtg[c.window()] for c in windows])[..., None]
+    states = torch.stack([c.states[c.window()] for c in windows])
+    a = torch.stack([c.actions[c.window()] for c in windows])
+    t = torch.stack([c.timesteps[c.window().start:c.window().start + 1] for c in windows])
     return rtg, states, a, t
 
 
@@ -290,17 +339,12 @@ class DecisionTransformerPolicy:
         self.greedy = greedy
         self.device = torch.device(device)
         self.generator = torch.Generator().manual_seed(seed)
-        K = model.cfg.context_len
-        self._states = [deque(maxlen=K) for _ in range(num_envs)]  # (d_model,) embeddings
-        self._actions = [deque(maxlen=K) for _ in range(num_envs)]
-        self._rtg = [deque(maxlen=K) for _ in range(num_envs)]
-        self._t = [deque(maxlen=K) for _ in range(num_envs)]
+        self._contexts = [ContextWindow(model.cfg.context_len) for _ in range(num_envs)]
         self._return_to_go = np.full(num_envs, self.target)
         self._step = np.zeros(num_envs, np.int64)
 
     def reset(self, env_index: int) -> None:
-        for buf in (self._states, self._actions, self._rtg, self._t):
-            buf[env_index].clear()
+        self._contexts[env_index].clear()
         self._return_to_go[env_index] = self.target
         self._step[env_index] = 0
 
@@ -309,10 +353,7 @@ class DecisionTransformerPolicy:
 
     def _push(self, env_index: int, embedded: torch.Tensor) -> None:
         """Open the step being chosen: its state embedding, return-to-go and timestep, and a placeholder action."""
-        self._states[env_index].append(embedded)
-        self._rtg[env_index].append(self._return_to_go[env_index])
-        self._t[env_index].append(self._step[env_index])
-        self._actions[env_index].append(np.zeros(4, np.int64))
+        self._contexts[env_index].push(embedded, self._return_to_go[env_index], self._step[env_index])
 
     @torch.inference_mode()
     def act(self, obs: np.ndarray, env_indices: np.ndarray) -> np.ndarray:
@@ -320,14 +361,14 @@ class DecisionTransformerPolicy:
         embedded = self.model.encode_states(torch.from_numpy(np.ascontiguousarray(obs))[:, None].to(self.device))[:, 0]  # (n, C)
         for j, i in enumerate(env_indices.tolist()):
             self._push(i, embedded[j])
-        for rows in _rows_by_length([len(self._states[i]) for i in env_indices.tolist()]).values():
+        for rows in _rows_by_length([self._contexts[i].len for i in env_indices.tolist()]).values():
             envs = [int(env_indices[j]) for j in rows]
-            rtg, states, a, t = _stacked_contexts([(self, i) for i in envs])
+            rtg, states, a, t = _stacked_contexts([self._contexts[i] for i in envs])
             logits = self.model(rtg.to(self.device), None, a.to(self.device), t.to(self.device), inference=True, states=states)
             chosen, _ = choose_actions(self.model.heads, logits[:, -1].float().cpu(), self.greedy, self.generator)  # (b, 4)
             for row, i, action in zip(rows, envs, chosen.numpy()):
                 out[row] = action
-                self._actions[i][-1] = action
+                self._contexts[i].choose(action)
         for i in env_indices.tolist():
             self._step[i] += 1
         return out
@@ -340,7 +381,7 @@ def act_together(players: Sequence[DecisionTransformerPolicy], obs: np.ndarray, 
     transformer pass per context length; each player chooses with its own generator and greediness,
     so its action is the one it gets stepped alone with the same inputs (tested)."""
     model = players[0].model
-    assert all(p.model is model and len(p._states) == 1 for p in players), "players of one model, one environment each"
+    assert all(p.model is model and len(p._contexts) == 1 for p in players), "players of one model, one environment each"
     net = serving_model(model, bf16)
     # (b, C), in the dtype the forward pass over whole frames makes (bf16 in the serving copy), so a session
     # step and a /v1/act on the same context compute alike
@@ -348,14 +389,14 @@ def act_together(players: Sequence[DecisionTransformerPolicy], obs: np.ndarray, 
     for p, e in zip(players, embedded):
         p._push(0, e)
     out = np.zeros((len(players), 4), np.int64)
-    for rows in _rows_by_length([len(p._states[0]) for p in players]).values():
+    for rows in _rows_by_length([p._contexts[0].len for p in players]).values():
         group = [players[j] for j in rows]
-        rtg, states, a, t = _stacked_contexts([(p, 0) for p in group])
+        rtg, states, a, t = _stacked_contexts([p._contexts[0] for p in group])
         logits = last_step_logits(net, rtg, a, t, states)[:, -1].float()  # (b, sum of head sizes)
         for row, (j, p) in enumerate(zip(rows, group)):
             chosen, _ = choose_actions(model.heads, logits[row:row + 1], p.greedy, p.generator)  # (1, 4)
             out[j] = chosen[0].numpy()
-            p._actions[0][-1] = out[j]
+            p._contexts[0].choose(out[j])
     for p in players:
         p._step[0] += 1
     return out

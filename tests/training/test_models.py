@@ -211,19 +211,24 @@ def test_unknown_names_are_refused_with_the_choices():
 @pytest.mark.parametrize("variant", ["baseline", "msat"])
 def test_policy_with_cached_state_embeddings_equals_the_full_forward(variant):
     """The playing policy keeps state embeddings, not frames; its logits must be those of a
-    forward pass over the raw frames of the same context (also once the context has rolled)."""
+    forward pass over the raw frames of the same context (also once the context has rolled, and
+    past the end of its window's buffer of 2K rows, twice); the server's one-environment players,
+    stepped together (``act_together``), must choose the same actions."""
     import numpy as np
 
-    from training.dt_player import DecisionTransformerPolicy
+    from training.dt_player import DecisionTransformerPolicy, act_together
 
     K = 4
     model = _model(variant, "standard", K=K)
     policy = DecisionTransformerPolicy(model, num_envs=2, target_return=5.0, greedy=True)
+    # the server's way: one-environment players stepped together (fp32 serving copy, traced at the full context)
+    players = [DecisionTransformerPolicy(model, num_envs=1, target_return=5.0, greedy=True) for _ in range(2)]
     g = np.random.default_rng(0)
     frames, rewards, actions = [], [], []
-    for t in range(K + 3):
+    for t in range(3 * K + 2):
         obs = g.integers(0, 256, (2, 3, 72, 128), dtype=np.uint8)
         chosen = policy.act(obs, np.array([0, 1]))
+        np.testing.assert_array_equal(act_together(players, obs), chosen)
         frames.append(obs)
         actions.append(chosen)
         # the same context, computed from raw frames
@@ -240,3 +245,5 @@ def test_policy_with_cached_state_embeddings_equals_the_full_forward(variant):
         rewards.append(r)
         policy.observe(0, r[0])
         policy.observe(1, r[1])
+        players[0].observe(0, r[0])
+        players[1].observe(0, r[1])
