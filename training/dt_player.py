@@ -68,16 +68,20 @@ def resolve_target_rtg(target_rtg: float | str | None, data_return_max: float) -
 
 
 def choose_actions(heads: ActionHeads, last_logits: torch.Tensor, greedy: bool,
-                   generator: torch.Generator | None = None) -> tuple[torch.Tensor, list[torch.Tensor]]:
+                   generator: torch.Generator | None = None, *,
+                   probabilities: bool = True) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
     """(b, sum of head sizes) logits of the last step -> (b, 4) sub-actions (each head's argmax or a
-    sample of it, decoded) and the 4 per-sub-action probability vectors."""
+    sample of it, decoded) and the 4 per-sub-action probability vectors, or None without
+    ``probabilities`` (a player's step, which reports none: a greedy one then takes no softmax)."""
+    if greedy and not probabilities:
+        return heads.argmax(last_logits.float()), None
     parts = heads.split(last_logits.float())
     probs = [torch.softmax(p, -1) for p in parts]
     if greedy:
         joint = torch.stack([p.argmax(-1) for p in parts], -1)
     else:
         joint = torch.stack([torch.multinomial(p, 1, generator=generator)[:, 0] for p in probs], -1)
-    return heads.decode(joint), heads.marginals(probs)
+    return heads.decode(joint), heads.marginals(probs) if probabilities else None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -365,7 +369,8 @@ class DecisionTransformerPolicy:
             envs = [int(env_indices[j]) for j in rows]
             rtg, states, a, t = _stacked_contexts([self._contexts[i] for i in envs])
             logits = self.model(rtg.to(self.device), None, a.to(self.device), t.to(self.device), inference=True, states=states)
-            chosen, _ = choose_actions(self.model.heads, logits[:, -1].float().cpu(), self.greedy, self.generator)  # (b, 4)
+            chosen, _ = choose_actions(self.model.heads, logits[:, -1].float().cpu(), self.greedy, self.generator,
+                                       probabilities=False)  # (b, 4)
             for row, i, action in zip(rows, envs, chosen.numpy()):
                 out[row] = action
                 self._contexts[i].choose(action)
@@ -394,7 +399,7 @@ def act_together(players: Sequence[DecisionTransformerPolicy], obs: np.ndarray, 
         rtg, states, a, t = _stacked_contexts([p._contexts[0] for p in group])
         logits = last_step_logits(net, rtg, a, t, states)[:, -1].float()  # (b, sum of head sizes)
         for row, (j, p) in enumerate(zip(rows, group)):
-            chosen, _ = choose_actions(model.heads, logits[row:row + 1], p.greedy, p.generator)  # (1, 4)
+            chosen, _ = choose_actions(model.heads, logits[row:row + 1], p.greedy, p.generator, probabilities=False)  # (1, 4)
             out[j] = chosen[0].numpy()
             p._contexts[0].choose(out[j])
     for p in players:

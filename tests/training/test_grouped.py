@@ -114,6 +114,13 @@ def test_choosing_decodes_the_joint_argmax_and_reports_its_marginals():
     joint = torch.softmax(logits[:, :6], -1).reshape(2, 3, 2)  # (turn, attack)
     assert torch.allclose(probs[0], joint.sum(2)) and torch.allclose(probs[3], joint.sum(1))
     assert all(torch.allclose(p.sum(-1), torch.ones(2)) for p in probs)
+    # a player's step asks for no probabilities: the same actions, greedy or drawn from the same seed
+    logits = torch.randn(64, 15, generator=torch.Generator().manual_seed(1))
+    for greedy in (True, False):
+        want, _ = choose_actions(heads, logits, greedy, torch.Generator().manual_seed(2))
+        got, none = choose_actions(heads, logits, greedy, torch.Generator().manual_seed(2), probabilities=False)
+        assert torch.equal(got, want) and none is None
+    assert len({tuple(row) for row in want.tolist()}) > 10  # drawn: many different actions
 
 
 def test_attention_labels_name_the_group_tokens():
