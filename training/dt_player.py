@@ -287,9 +287,12 @@ class ContextWindow:
         self.end = 0  # rows [end - len, end) are the window
         self.len = 0
         self.states: torch.Tensor | None = None  # (2K, C), allocated at the first step in the embeddings' dtype
-        self.actions = torch.zeros(2 * K, len(ACTION_NVEC), dtype=torch.int64)  # the last step's: a placeholder, then the choice
-        self.rtg = torch.zeros(2 * K, dtype=torch.float32)
-        self.timesteps = torch.zeros(2 * K, dtype=torch.int64)
+        # numpy arrays, written a row per step (a numpy store costs a fraction of a torch one); the passes read
+        # them as tensors sharing their memory
+        self._actions = np.zeros((2 * K, len(ACTION_NVEC)), np.int64)  # the last step's: a placeholder, then the choice
+        self._rtg = np.zeros(2 * K, np.float32)
+        self._timesteps = np.zeros(2 * K, np.int64)
+        self.actions, self.rtg, self.timesteps = (torch.from_numpy(a) for a in (self._actions, self._rtg, self._timesteps))
 
     def clear(self) -> None:
         self.end = self.len = 0
@@ -306,9 +309,9 @@ class ContextWindow:
             self.end = self.K - 1
         j = self.end
         self.states[j] = embedded
-        self.actions[j] = 0
-        self.rtg[j] = rtg
-        self.timesteps[j] = timestep
+        self._actions[j] = 0
+        self._rtg[j] = rtg
+        self._timesteps[j] = timestep
         self.end += 1
         self.len = min(self.len + 1, self.K)
 
@@ -317,7 +320,7 @@ class ContextWindow:
 
     def choose(self, action: np.ndarray) -> None:
         """The action chosen for the step being chosen."""
-        self.actions[self.end - 1] = torch.from_numpy(np.asarray(action, np.int64))
+        self._actions[self.end - 1] = action
 
 
 def _stacked_contexts(windows: Sequence[ContextWindow]):
