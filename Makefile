@@ -60,6 +60,7 @@ bench: install
 	test -d $(DEMO_DIR)/expert || $(MAKE) demo
 	$(BIN)/python benchmarks/bench_training.py --data $(DEMO_DIR)/expert
 	$(BIN)/python benchmarks/bench_serving.py --seconds 5
+	$(BIN)/python benchmarks/bench_batching.py --seconds 5
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -103,8 +103,9 @@ class MicroBatcher:
         Each caller is woken only by what it waits for: its answer, its turn to lead, a request
         joining the batch it gathers. Waking every waiting thread at every request and answer cost
         CPU, and it missed this wake-up: a request queued while a batch gathered slept on after the
-        batch had started, with a core free, until the next answer (8 threads stepping through the
-        real pass: 3-9% more steps/s and larger batches without that, measured)."""
+        batch had started, with a core free, until the next answer (8 clients stepping through the
+        real pass, ``benchmarks/bench_batching.py``: 3.6% more steps/s, the median of 12 alternating
+        pairs, 9 of them in favour, on a noisy machine)."""
         if self._queue and self._running < self.concurrency:
             self._queue[0].wake.notify()
 
