@@ -286,7 +286,7 @@ class ContextWindow:
         self.K = K
         self.end = 0  # rows [end - len, end) are the window
         self.len = 0
-        self.states: torch.Tensor | None = None  # (2K, C), allocated at the first step in the embeddings' dtype
+        self.states: torch.Tensor | None = None  # (2K, C), allocated at the first step in the embeddings' dtype and device
         # numpy arrays, written a row per step (a numpy store costs a fraction of a torch one); the passes read
         # them as tensors sharing their memory
         self._actions = np.zeros((2 * K, len(ACTION_NVEC)), np.int64)  # the last step's: a placeholder, then the choice
@@ -300,7 +300,7 @@ class ContextWindow:
     def push(self, embedded: torch.Tensor, rtg: float, timestep: int) -> None:
         """Open the step being chosen: its state embedding (C,), return-to-go and timestep, and a placeholder action."""
         if self.states is None:
-            self.states = torch.empty(2 * self.K, embedded.shape[-1], dtype=embedded.dtype)
+            self.states = torch.empty(2 * self.K, embedded.shape[-1], dtype=embedded.dtype, device=embedded.device)
         assert self.states.dtype == embedded.dtype, f"embeddings of one context in one dtype, got {embedded.dtype} after {self.states.dtype}"
         if self.end == 2 * self.K:
             keep = slice(self.end - self.K + 1, self.end)
