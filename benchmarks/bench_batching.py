@@ -15,7 +15,6 @@ machine), so a change to the batcher is measured against the code before it in o
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import shutil
 import sys
 import tempfile
@@ -27,14 +26,6 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-
-
-def load_module(path: Path, name: str):
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
 
 
 def measure(batching, players, frames, bf16: bool, seconds: float, round_trip_s: float) -> tuple[float, float, float]:
@@ -89,6 +80,7 @@ def main() -> None:
 
     sys.path.insert(0, str(REPO / "benchmarks"))
     from bench_serving import tiny_run
+    from bench_step_ab import load_module
 
     torch.set_num_threads(1)
     bf16, why = native_cpu_bf16()

@@ -31,8 +31,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 
-def load_old(path: Path):
-    spec = importlib.util.spec_from_file_location("old_dt_player", path)
+def load_module(path: Path, name: str):
+    """The Python file at ``path`` as a module ``name`` of its own, beside the one the tree imports."""
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses look their module up
     spec.loader.exec_module(module)
@@ -58,7 +59,7 @@ def main() -> None:
     sys.path.insert(0, str(REPO / "benchmarks"))
     from bench_serving import tiny_run
 
-    old = load_old(args.old.resolve())
+    old = load_module(args.old.resolve(), "old_dt_player")
     torch.set_num_threads(1)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})

@@ -73,15 +73,13 @@ def choose_actions(heads: ActionHeads, last_logits: torch.Tensor, greedy: bool,
     """(b, sum of head sizes) logits of the last step -> (b, 4) sub-actions (each head's argmax or a
     sample of it, decoded) and the 4 per-sub-action probability vectors, or None without
     ``probabilities`` (a player's step, which reports none: a greedy one then takes no softmax)."""
-    if greedy and not probabilities:
-        return heads.argmax(last_logits.float()), None
-    parts = heads.split(last_logits.float())
-    probs = [torch.softmax(p, -1) for p in parts]
+    logits = last_logits.float()
+    probs = None if greedy and not probabilities else [torch.softmax(p, -1) for p in heads.split(logits)]
     if greedy:
-        joint = torch.stack([p.argmax(-1) for p in parts], -1)
+        chosen = heads.argmax(logits)
     else:
-        joint = torch.stack([torch.multinomial(p, 1, generator=generator)[:, 0] for p in probs], -1)
-    return heads.decode(joint), heads.marginals(probs) if probabilities else None
+        chosen = heads.decode(torch.stack([torch.multinomial(p, 1, generator=generator)[:, 0] for p in probs], -1))
+    return chosen, heads.marginals(probs) if probabilities else None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -285,7 +283,6 @@ class ContextWindow:
     def __init__(self, K: int):
         self.K = K
         self.end = 0  # rows [end - len, end) are the window
-        self.len = 0
         self.states: torch.Tensor | None = None  # (2K, C), allocated at the first step in the embeddings' dtype and device
         # numpy arrays, written a row per step (a numpy store costs a fraction of a torch one); the passes read
         # them as tensors sharing their memory
@@ -294,8 +291,13 @@ class ContextWindow:
         self._timesteps = np.zeros(2 * K, np.int64)
         self.actions, self.rtg, self.timesteps = (torch.from_numpy(a) for a in (self._actions, self._rtg, self._timesteps))
 
+    @property
+    def len(self) -> int:
+        """Steps in the window: every step so far, up to K (once the rows have moved, ``end`` is at least K)."""
+        return min(self.end, self.K)
+
     def clear(self) -> None:
-        self.end = self.len = 0
+        self.end = 0
 
     def push(self, embedded: torch.Tensor, rtg: float, timestep: int) -> None:
         """Open the step being chosen: its state embedding (C,), return-to-go and timestep, and a placeholder action."""
@@ -313,7 +315,6 @@ class ContextWindow:
         self._rtg[j] = rtg
         self._timesteps[j] = timestep
         self.end += 1
-        self.len = min(self.len + 1, self.K)
 
     def window(self) -> slice:
         return slice(self.end - self.len, self.end)
@@ -326,15 +327,11 @@ class ContextWindow:
 def _stacked_contexts(windows: Sequence[ContextWindow]):
     """Context windows of one length -> the forward pass's inputs: returns-to-go (b, L, 1), state
     embeddings (b, L, C), actions (b, L, 4) and the first timesteps (b, 1); one window's are views."""
-    w = windows[0].window()
-    if len(windows) == 1:
-        c = windows[0]
-        return c.rtg[w][None, :, None], c.states[w][None], c.actions[w][None], c.timesteps[w.start:w.start + 1][None]
-    rtg = torch.stack([c.rtg[c.window()] for c in windows])[..., None]
-    states = torch.stack([c.states[c.window()] for c in windows])
-    a = torch.stack([c.actions[c.window()] for c in windows])
-    t = torch.stack([c.timesteps[c.window().start:c.window().start + 1] for c in windows])
-    return rtg, states, a, t
+    if len(windows) > 1:
+        return tuple(torch.cat(parts) for parts in zip(*(_stacked_contexts([c]) for c in windows)))
+    c = windows[0]
+    w = c.window()
+    return c.rtg[w][None, :, None], c.states[w][None], c.actions[w][None], c.timesteps[w.start:w.start + 1][None]
 
 
 class DecisionTransformerPolicy:
