@@ -398,9 +398,11 @@ def act_together(players: Sequence[DecisionTransformerPolicy], obs: np.ndarray, 
         group = [players[j] for j in rows]
         rtg, states, a, t = _stacked_contexts([p._contexts[0] for p in group])
         logits = last_step_logits(net, rtg, a, t, states)[:, -1].float()  # (b, sum of head sizes)
+        # the greedy players' argmaxes in one call (a row's argmax is its own); each other player draws alone
+        greedy = choose_actions(model.heads, logits, True, probabilities=False)[0].numpy() if any(p.greedy for p in group) else None
         for row, (j, p) in enumerate(zip(rows, group)):
-            chosen, _ = choose_actions(model.heads, logits[row:row + 1], p.greedy, p.generator, probabilities=False)  # (1, 4)
-            out[j] = chosen[0].numpy()
+            out[j] = greedy[row] if p.greedy else choose_actions(
+                model.heads, logits[row:row + 1], False, p.generator, probabilities=False)[0][0].numpy()  # (4,)
             p._contexts[0].choose(out[j])
     for p in players:
         p._step[0] += 1

@@ -98,6 +98,26 @@ def test_every_joint_action_round_trips(groups):
     assert torch.equal(heads.decode(joint), ALL_ACTIONS)
 
 
+@pytest.mark.parametrize("groups", [((0, 1, 2, 3),), ((0, 3), (1, 2)), ((0,), (1,), (2,), (3,)), ((1,), (0, 2, 3)), ((2, 0), (3,), (1,))])
+def test_the_argmax_is_each_heads_first_best_class_decoded(groups):
+    """heads.argmax takes one argmax over the heads side by side (padded to the widest); here each head
+    is read on its own, ties to the first class, and its joint value decoded by hand (mixed radix)."""
+    heads = ActionHeads(groups)
+    g = torch.Generator().manual_seed(3)
+    logits = torch.randn(300, sum(heads.sizes), generator=g).round(decimals=1)  # many ties
+    logits[:20] = 0.0  # every class tied: the first of each head
+    want = np.zeros((300, 4), np.int64)
+    start = 0
+    for group, size in zip(groups, heads.sizes):
+        joint = logits[:, start:start + size].numpy().argmax(1)  # numpy: the first of equal maxima
+        for d in reversed(group):
+            want[:, d], joint = joint % ACTION_NVEC[d], joint // ACTION_NVEC[d]
+        start += size
+    assert np.array_equal(heads.argmax(logits).numpy(), want)
+    assert np.array_equal(heads.argmax(logits[:20]).numpy(), np.zeros((20, 4)))
+    assert torch.equal(heads.argmax(logits[None])[0], heads.argmax(logits))  # any leading dimensions
+
+
 def test_choosing_decodes_the_joint_argmax_and_reports_its_marginals():
     heads = ActionHeads(((0, 3), (1, 2)))
     logits = torch.full((2, 15), -10.0)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 
 import torch
+from torch.nn import functional as F
 
 from datasets.schema import ACTION_NVEC
 
@@ -30,6 +31,22 @@ class ActionHeads:
             for d in reversed(group):
                 self._group_of[d], self._stride[d] = h, stride
                 stride *= ACTION_NVEC[d]
+        # groups of one in dimension order (baseline, MAT, M-SAT): a joint value is its sub-action
+        self._identity = self.groups == tuple((d,) for d in range(len(ACTION_NVEC)))
+        # each head's columns of the logits side by side, padded to the widest head with the column
+        # past the end (which argmax fills with -inf): (G, widest)
+        starts = [sum(self.sizes[:h]) for h in range(len(self.sizes))]
+        self._columns = torch.tensor([[s + i if i < n else sum(self.sizes) for i in range(max(self.sizes))]
+                                      for s, n in zip(starts, self.sizes)])
+        self._on_device: dict[torch.device, tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+
+    def _tensors(self, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The index tensors on ``device`` (made once: making them cost ~10 us a call): strides, sizes,
+        each dimension's head, the padded columns."""
+        if device not in self._on_device:
+            self._on_device[device] = tuple(t.to(device) for t in (
+                torch.tensor(self._stride), torch.tensor(ACTION_NVEC), torch.tensor(self._group_of), self._columns))
+        return self._on_device[device]
 
     def targets(self, actions: torch.Tensor) -> torch.Tensor:
         """(..., 4) int64 sub-actions -> (..., G) int64 joint values, one per head."""
@@ -38,18 +55,22 @@ class ActionHeads:
         return ((actions * stride).unsqueeze(-1) * member).sum(-2)  # (..., G)
 
     def decode(self, joint: torch.Tensor) -> torch.Tensor:
-        """(..., G) joint values -> (..., 4) sub-actions."""
-        stride = torch.tensor(self._stride, device=joint.device)
-        nvec = torch.tensor(ACTION_NVEC, device=joint.device)
-        return (joint[..., self._group_of] // stride) % nvec  # (..., 4)
+        """(..., G) joint values, each one of its head's classes -> (..., 4) sub-actions."""
+        if self._identity:
+            return joint
+        stride, nvec, group_of, _ = self._tensors(joint.device)
+        return (joint[..., group_of] // stride) % nvec  # (..., 4)
 
     def split(self, logits: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """(..., sum(sizes)) -> one (..., size) tensor of logits per head."""
         return torch.split(logits, self.sizes, dim=-1)
 
     def argmax(self, logits: torch.Tensor) -> torch.Tensor:
-        """(..., sum(sizes)) logits -> (..., 4) sub-actions of each head's most likely joint value."""
-        return self.decode(torch.stack([part.argmax(-1) for part in self.split(logits)], -1))
+        """(..., sum(sizes)) logits -> (..., 4) sub-actions of each head's most likely joint value (the
+        first, on a tie). One argmax over the heads side by side, padded with -inf to the widest:
+        an argmax per head and a stack cost ~4x its ~12 us a call (a player's greedy step)."""
+        padded = F.pad(logits, (0, 1), value=float("-inf"))[..., self._tensors(logits.device)[3]]  # (..., G, widest)
+        return self.decode(padded.argmax(-1))
 
     def marginals(self, probs: list[torch.Tensor]) -> list[torch.Tensor]:
         """Per-head (b, size) joint probabilities -> the (b, n_d) probabilities of each of the 4 sub-actions."""
