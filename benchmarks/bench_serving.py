@@ -1,6 +1,6 @@
 """Serving latency: session steps through the real server on 127.0.0.1 vs the same step in process.
 
-    python benchmarks/bench_serving.py --run runs/cpu_msat [--seconds 5] [--threads 1,2]
+    python benchmarks/bench_serving.py --run runs/cpu_msat [--seconds 5] [--threads 1,2] [--repeats 1]
 
 For each ``--threads`` value T it starts `corridor serve` (``CORRIDOR_TORCH_THREADS=T``) on a free
 loopback port with a temporary home holding the given training run as a model, and measures, after a
@@ -15,7 +15,11 @@ warm-up that fills each context:
 * 1 client while a neighbour process burns one core: p50/p99 (what a shared machine does to the
   threads setting);
 * for the first T only: a base64 JSON step and a stateless /v1/act with a whole context.
-Ratios are within this one run. Without --run, a tiny model is trained first (seconds).
+Ratios are within this one run. With ``--repeats N`` the in-process step and the 1- and 8-client
+configurations are measured N times in turn (a round each), and each figure is the median over the
+rounds, a ratio the median of the rounds' own ratios: on a shared machine one round's 1-client
+figure alone moved the 8-client ratio from 2.4x to 3.2x. Without --run, a tiny model is trained first
+(seconds).
 """
 
 from __future__ import annotations
@@ -156,7 +160,7 @@ def _client_process(url, context, seconds, start, seed, transport, out) -> None:
 
 
 def clients(url: str, n: int, context: int, seconds: float, transport: str = "raw",
-            server_pid: int | None = None) -> tuple[list[float], float, int, str, float]:
+            server_pid: int | None = None) -> tuple[list[float], float, int, tuple[float, float], float]:
     """n clients at once (one: in this process; more: one process each) -> latencies, total steps/s, failures,
     where the CPU went (the server's and the clients' CPU ms per step while they stepped), and the
     steps/s that this machine's cores would allow at that CPU cost per step, all of them busy with it."""
@@ -184,9 +188,12 @@ def clients(url: str, n: int, context: int, seconds: float, transport: str = "ra
     times = [x for r in results for x in r[0]]
     steps = max(1, len(times))
     server_ms, client_ms = 1e3 * server_cpu / steps, 1e3 * sum(r[3] for r in results) / steps
-    cpu = f"CPU ms/step: server {server_ms:.2f}, clients {client_ms:.2f}"
     ceiling = machine_cores() * 1e3 / (server_ms + client_ms)  # the cores this benchmark, its server and clients may use
-    return times, sum(len(r[0]) / r[2] for r in results), sum(r[1] for r in results), cpu, ceiling
+    return times, sum(len(r[0]) / r[2] for r in results), sum(r[1] for r in results), (server_ms, client_ms), ceiling
+
+
+def cpu_note(cpu: tuple[float, float]) -> str:
+    return f"CPU ms/step: server {cpu[0]:.2f}, clients {cpu[1]:.2f}"
 
 
 def _burn(stop) -> None:
@@ -220,19 +227,37 @@ def stop_server(server: subprocess.Popen) -> None:
         os.killpg(server.pid, signal.SIGKILL)
 
 
-def measure(url: str, server_pid: int, run_dir: Path, K: int, seconds: float, threads: int, bf16: bool, extras: bool) -> list[tuple]:
-    local = in_process(run_dir, K, seconds, threads, bf16)
-    lp50, lp99 = percentiles(local)
-    rows = [(f"in-process step (act_together, {'bf16' if bf16 else 'fp32'}, {threads} thread(s))", lp50, lp99, len(local) / sum(local),
-             1.0, "")]
+def measure(url: str, server_pid: int, run_dir: Path, K: int, seconds: float, threads: int, bf16: bool, extras: bool,
+            repeats: int = 1) -> list[tuple]:
+    med = lambda xs: float(np.median(xs))  # noqa: E731 - over the rounds
+    rounds = []
+    for _ in range(repeats):  # the in-process step and the 1- and 8-client figures, a round at a time
+        local = in_process(run_dir, K, seconds, threads, bf16)
+        figures = {"local": (*percentiles(local), len(local) / sum(local))}
+        for transport in ("raw", "stream"):
+            one, rate, fail, cpu, _ = clients(url, 1, K, seconds, transport, server_pid)
+            many, many_rate, failures, many_cpu, ceiling = clients(url, CLIENTS, K, seconds, transport, server_pid)
+            figures[transport] = dict(one=(*percentiles(one), rate), fail=fail, cpu=cpu, many=(*percentiles(many), many_rate),
+                                      failures=failures, many_cpu=many_cpu, ceiling=ceiling)
+        rounds.append(figures)
+    lp50 = med([r["local"][0] for r in rounds])
+    of = f" (medians of {repeats} rounds)" if repeats > 1 else ""
+    rows = [(f"in-process step (act_together, {'bf16' if bf16 else 'fp32'}, {threads} thread(s)){of}", lp50,
+             med([r["local"][1] for r in rounds]), med([r["local"][2] for r in rounds]), 1.0, "")]
     for transport, name in (("raw", "session step, raw frame"), ("stream", "session stream (WebSocket), raw frame")):
-        one, rate, fail, cpu, _ = clients(url, 1, K, seconds, transport, server_pid)
-        p50, p99 = percentiles(one)
-        rows.append((f"{name}, 1 client", p50, p99, rate, p50 / lp50, f"{fail} failed; {cpu}"))
-        many, many_rate, failures, cpu, ceiling = clients(url, CLIENTS, K, seconds, transport, server_pid)
-        p50, p99 = percentiles(many)
-        rows.append((f"{name}, {CLIENTS} clients at once", p50, p99, many_rate, p50 / lp50,
-                     f"{failures} failed; {many_rate / rate:.2f}x one client's steps/s (at this CPU per step the cores allow {ceiling:.0f}, {ceiling / rate:.2f}x); {cpu}"))
+        f = [r[transport] for r in rounds]
+        ratio = med([x["one"][0] / r["local"][0] for x, r in zip(f, rounds)])
+        cpu = tuple(med([x["cpu"][i] for x in f]) for i in range(2))
+        rows.append((f"{name}, 1 client", med([x["one"][0] for x in f]), med([x["one"][1] for x in f]), med([x["one"][2] for x in f]),
+                     ratio, f"{sum(x['fail'] for x in f)} failed; {cpu_note(cpu)}"))
+        gain = med([x["many"][2] / x["one"][2] for x in f])
+        allow = med([x["ceiling"] for x in f])
+        allow_x = med([x["ceiling"] / x["one"][2] for x in f])
+        many_cpu = tuple(med([x["many_cpu"][i] for x in f]) for i in range(2))
+        rows.append((f"{name}, {CLIENTS} clients at once", med([x["many"][0] for x in f]), med([x["many"][1] for x in f]),
+                     med([x["many"][2] for x in f]), med([x["many"][0] / r["local"][0] for x, r in zip(f, rounds)]),
+                     f"{sum(x['failures'] for x in f)} failed; {gain:.2f}x one client's steps/s (at this CPU per step the cores "
+                     f"allow {allow:.0f}, {allow_x:.2f}x); {cpu_note(many_cpu)}"))
     stop = mp.get_context("spawn").Event()
     neighbour = mp.get_context("spawn").Process(target=_burn, args=(stop,))
     neighbour.start()
@@ -267,6 +292,7 @@ def main() -> None:
     ap.add_argument("--run", type=Path, help="training run directory (model.pt, data.json); default: train a tiny one")
     ap.add_argument("--seconds", type=float, default=5.0, help="measured seconds per configuration (bounded)")
     ap.add_argument("--threads", default="1,2", help="comma-separated CORRIDOR_TORCH_THREADS values to compare")
+    ap.add_argument("--repeats", type=int, default=1, help="rounds of the in-process, 1- and 8-client figures (bounded to 5): medians")
     args = ap.parse_args()
     from hardware import cpu_model, native_cpu_bf16
 
@@ -282,7 +308,8 @@ def main() -> None:
         for k, threads in enumerate(int(t) for t in args.threads.split(",")):
             server, url = start_server(home, threads, tmp / "server.log")
             try:
-                rows = measure(url, server.pid, run_dir, K, seconds, threads, bf16, extras=k == 0)
+                rows = measure(url, server.pid, run_dir, K, seconds, threads, bf16, extras=k == 0,
+                               repeats=max(1, min(args.repeats, 5)))
             finally:
                 stop_server(server)
             print(f"\nCORRIDOR_TORCH_THREADS={threads}\n\n| path | p50 ms | p99 ms | steps/s | p50 / in-process p50 | |\n|---|---|---|---|---|---|")
