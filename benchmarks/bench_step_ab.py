@@ -8,10 +8,10 @@ On a shared machine the same step measures 3.3-6.5 ms from one run to the next, 
 few percent cannot be seen by running old and new code one after the other. This loads the old
 file as a module of its own beside the current one (its imports resolve to the current tree: only
 ``dt_player`` differs), gives each version its own players of the same model, and alternates their
-steps (old, new, new, old, ...), so both see the same machine. With ``--old-heads`` the old
-version's players play a copy of the model whose action heads are the old file's. It prints each version's median
-step (``act_together``, bf16 where the CPU runs it natively, one torch thread, pinned to one core),
-their ratio, and whether the two chose the same actions at every step. Without ``--run``, a tiny
+steps (old, new, new, old, ...), so both see the same machine (with ``--old-heads``, the old
+version's players play a copy of the model whose action heads are the old file's). It prints each
+version's median step (``act_together``, bf16 where the CPU runs it natively, one torch thread,
+pinned to one core), their ratio, and whether the two chose the same actions at every step. Without ``--run``, a tiny
 model is trained first (seconds). A gap between steps (``--gap-ms``) stands for a client's round
 trip, after which the caches are cooler.
 """

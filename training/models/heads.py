@@ -69,7 +69,8 @@ class ActionHeads:
         """(..., sum(sizes)) logits -> (..., 4) sub-actions of each head's most likely joint value (the
         first, on a tie). One argmax over the heads side by side, padded with -inf to the widest:
         an argmax per head and a stack cost ~4x its ~12 us a call (a player's greedy step)."""
-        padded = F.pad(logits, (0, 1), value=float("-inf"))[..., self._tensors(logits.device)[3]]  # (..., G, widest)
+        *_, columns = self._tensors(logits.device)
+        padded = F.pad(logits, (0, 1), value=float("-inf"))[..., columns]  # (..., G, widest)
         return self.decode(padded.argmax(-1))
 
     def marginals(self, probs: list[torch.Tensor]) -> list[torch.Tensor]:
