@@ -17,9 +17,9 @@ warm-up that fills each context:
 * for the first T only: a base64 JSON step and a stateless /v1/act with a whole context.
 Ratios are within this one run. With ``--repeats N`` the in-process step and the 1- and 8-client
 configurations are measured N times in turn (a round each), and each figure is the median over the
-rounds, a ratio the median of the rounds' own ratios: on a shared machine one round's 1-client
-figure alone moved the 8-client ratio from 2.4x to 3.2x. Without --run, a tiny model is trained first
-(seconds).
+rounds, a ratio the median of the rounds' own ratios: on a shared machine the same code's 1-client
+stream step measured 5.4 to 7.7 ms from one run to the next in a day, and a ratio against one such
+figure moves with it. Without --run, a tiny model is trained first (seconds).
 """
 
 from __future__ import annotations
