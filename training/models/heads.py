@@ -11,11 +11,19 @@ variant grouped has one head per group.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 from torch.nn import functional as F
 
 from datasets.schema import ACTION_NVEC
+
+
+class _IndexTensors(NamedTuple):
+    stride: torch.Tensor  # (4,) each dimension's place value in its head's joint value
+    nvec: torch.Tensor  # (4,) each dimension's size
+    group_of: torch.Tensor  # (4,) each dimension's head
+    columns: torch.Tensor  # (G, widest) each head's logit columns, padded with the column past the end
 
 
 class ActionHeads:
@@ -34,32 +42,31 @@ class ActionHeads:
         # groups of one in dimension order (baseline, MAT, M-SAT): a joint value is its sub-action
         self._identity = self.groups == tuple((d,) for d in range(len(ACTION_NVEC)))
         # each head's columns of the logits side by side, padded to the widest head with the column
-        # past the end (which argmax fills with -inf): (G, widest)
+        # past the end (which argmax fills with -inf)
         starts = [sum(self.sizes[:h]) for h in range(len(self.sizes))]
         self._columns = torch.tensor([[s + i if i < n else sum(self.sizes) for i in range(max(self.sizes))]
                                       for s, n in zip(starts, self.sizes)])
-        self._on_device: dict[torch.device, tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+        self._on_device: dict[torch.device, _IndexTensors] = {}
 
-    def _tensors(self, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The index tensors on ``device`` (made once: making them cost ~10 us a call): strides, sizes,
-        each dimension's head, the padded columns."""
+    def _tensors(self, device: torch.device) -> _IndexTensors:
+        """The index tensors on ``device``, made once (making them cost ~10 us a call)."""
         if device not in self._on_device:
-            self._on_device[device] = tuple(t.to(device) for t in (
-                torch.tensor(self._stride), torch.tensor(ACTION_NVEC), torch.tensor(self._group_of), self._columns))
+            self._on_device[device] = _IndexTensors(*(t.to(device) for t in (
+                torch.tensor(self._stride), torch.tensor(ACTION_NVEC), torch.tensor(self._group_of), self._columns)))
         return self._on_device[device]
 
     def targets(self, actions: torch.Tensor) -> torch.Tensor:
         """(..., 4) int64 sub-actions -> (..., G) int64 joint values, one per head."""
-        stride = torch.tensor(self._stride, device=actions.device)
-        member = torch.nn.functional.one_hot(torch.tensor(self._group_of, device=actions.device), len(self.groups))  # (4, G)
-        return ((actions * stride).unsqueeze(-1) * member).sum(-2)  # (..., G)
+        t = self._tensors(actions.device)
+        member = F.one_hot(t.group_of, len(self.groups))  # (4, G)
+        return ((actions * t.stride).unsqueeze(-1) * member).sum(-2)  # (..., G)
 
     def decode(self, joint: torch.Tensor) -> torch.Tensor:
         """(..., G) joint values, each one of its head's classes -> (..., 4) sub-actions."""
         if self._identity:
             return joint
-        stride, nvec, group_of, _ = self._tensors(joint.device)
-        return (joint[..., group_of] // stride) % nvec  # (..., 4)
+        t = self._tensors(joint.device)
+        return (joint[..., t.group_of] // t.stride) % t.nvec  # (..., 4)
 
     def split(self, logits: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """(..., sum(sizes)) -> one (..., size) tensor of logits per head."""
@@ -69,8 +76,7 @@ class ActionHeads:
         """(..., sum(sizes)) logits -> (..., 4) sub-actions of each head's most likely joint value (the
         first, on a tie). One argmax over the heads side by side, padded with -inf to the widest:
         an argmax per head and a stack cost ~4x its ~12 us a call (a player's greedy step)."""
-        *_, columns = self._tensors(logits.device)
-        padded = F.pad(logits, (0, 1), value=float("-inf"))[..., columns]  # (..., G, widest)
+        padded = F.pad(logits, (0, 1), value=float("-inf"))[..., self._tensors(logits.device).columns]  # (..., G, widest)
         return self.decode(padded.argmax(-1))
 
     def marginals(self, probs: list[torch.Tensor]) -> list[torch.Tensor]:
