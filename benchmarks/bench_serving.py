@@ -38,6 +38,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Callable, NamedTuple
 
 import httpx
 import numpy as np
@@ -227,37 +228,53 @@ def stop_server(server: subprocess.Popen) -> None:
         os.killpg(server.pid, signal.SIGKILL)
 
 
+class Run(NamedTuple):
+    """One configuration's figures in one round: latencies' p50 and p99 (ms), total steps/s, failures,
+    CPU ms a step (server, clients) and the steps/s the cores allow at that CPU."""
+
+    p50: float
+    p99: float
+    rate: float
+    failures: int = 0
+    cpu: tuple[float, float] = (float("nan"), float("nan"))
+    ceiling: float = float("nan")
+
+
+def run_clients(url: str, n: int, K: int, seconds: float, transport: str, server_pid: int) -> Run:
+    times, rate, failures, cpu, ceiling = clients(url, n, K, seconds, transport, server_pid)
+    return Run(*percentiles(times), rate, failures, cpu, ceiling)
+
+
 def measure(url: str, server_pid: int, run_dir: Path, K: int, seconds: float, threads: int, bf16: bool, extras: bool,
             repeats: int = 1) -> list[tuple]:
-    med = lambda xs: float(np.median(xs))  # noqa: E731 - over the rounds
-    rounds = []
-    for _ in range(repeats):  # the in-process step and the 1- and 8-client figures, a round at a time
+    rounds = []  # per round: the in-process step, then (1 client, 8 clients) per transport
+    for _ in range(repeats):
         local = in_process(run_dir, K, seconds, threads, bf16)
-        figures = {"local": (*percentiles(local), len(local) / sum(local))}
-        for transport in ("raw", "stream"):
-            one, rate, fail, cpu, _ = clients(url, 1, K, seconds, transport, server_pid)
-            many, many_rate, failures, many_cpu, ceiling = clients(url, CLIENTS, K, seconds, transport, server_pid)
-            figures[transport] = dict(one=(*percentiles(one), rate), fail=fail, cpu=cpu, many=(*percentiles(many), many_rate),
-                                      failures=failures, many_cpu=many_cpu, ceiling=ceiling)
-        rounds.append(figures)
-    lp50 = med([r["local"][0] for r in rounds])
+        rounds.append({"local": Run(*percentiles(local), len(local) / sum(local)),
+                       **{transport: (run_clients(url, 1, K, seconds, transport, server_pid),
+                                      run_clients(url, CLIENTS, K, seconds, transport, server_pid))
+                          for transport in ("raw", "stream")}})
+
+    def median(figure: Callable[[dict], float]) -> float:  # of a figure over the rounds
+        return float(np.median([figure(r) for r in rounds]))
+
+    def cpu(key: str, which: int) -> tuple[float, float]:
+        return median(lambda r: r[key][which].cpu[0]), median(lambda r: r[key][which].cpu[1])
+
+    lp50 = median(lambda r: r["local"].p50)
     of = f" (medians of {repeats} rounds)" if repeats > 1 else ""
     rows = [(f"in-process step (act_together, {'bf16' if bf16 else 'fp32'}, {threads} thread(s)){of}", lp50,
-             med([r["local"][1] for r in rounds]), med([r["local"][2] for r in rounds]), 1.0, "")]
-    for transport, name in (("raw", "session step, raw frame"), ("stream", "session stream (WebSocket), raw frame")):
-        f = [r[transport] for r in rounds]
-        ratio = med([x["one"][0] / r["local"][0] for x, r in zip(f, rounds)])
-        cpu = tuple(med([x["cpu"][i] for x in f]) for i in range(2))
-        rows.append((f"{name}, 1 client", med([x["one"][0] for x in f]), med([x["one"][1] for x in f]), med([x["one"][2] for x in f]),
-                     ratio, f"{sum(x['fail'] for x in f)} failed; {cpu_note(cpu)}"))
-        gain = med([x["many"][2] / x["one"][2] for x in f])
-        allow = med([x["ceiling"] for x in f])
-        allow_x = med([x["ceiling"] / x["one"][2] for x in f])
-        many_cpu = tuple(med([x["many_cpu"][i] for x in f]) for i in range(2))
-        rows.append((f"{name}, {CLIENTS} clients at once", med([x["many"][0] for x in f]), med([x["many"][1] for x in f]),
-                     med([x["many"][2] for x in f]), med([x["many"][0] / r["local"][0] for x, r in zip(f, rounds)]),
-                     f"{sum(x['failures'] for x in f)} failed; {gain:.2f}x one client's steps/s (at this CPU per step the cores "
-                     f"allow {allow:.0f}, {allow_x:.2f}x); {cpu_note(many_cpu)}"))
+             median(lambda r: r["local"].p99), median(lambda r: r["local"].rate), 1.0, "")]
+    for key, name in (("raw", "session step, raw frame"), ("stream", "session stream (WebSocket), raw frame")):
+        for which, label in ((0, "1 client"), (1, f"{CLIENTS} clients at once")):
+            note = f"{sum(r[key][which].failures for r in rounds)} failed; "
+            if which == 1:
+                note += (f"{median(lambda r: r[key][1].rate / r[key][0].rate):.2f}x one client's steps/s (at this CPU per step "
+                         f"the cores allow {median(lambda r: r[key][1].ceiling):.0f}, "
+                         f"{median(lambda r: r[key][1].ceiling / r[key][0].rate):.2f}x); ")
+            rows.append((f"{name}, {label}", median(lambda r: r[key][which].p50), median(lambda r: r[key][which].p99),
+                         median(lambda r: r[key][which].rate), median(lambda r: r[key][which].p50 / r["local"].p50),
+                         note + cpu_note(cpu(key, which))))
     stop = mp.get_context("spawn").Event()
     neighbour = mp.get_context("spawn").Process(target=_burn, args=(stop,))
     neighbour.start()
