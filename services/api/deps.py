@@ -105,7 +105,7 @@ def stream_caller(settings: Settings, headers) -> str:
 
 Read = [Depends(read_scope)]
 Write = [Depends(write_scope)]
-Caller = Annotated[str, Depends(calling_token)]
+Caller = Annotated[str, Depends(calling_token)]  # checks the read scope itself: a route taking it needs no Read
 JobId = Annotated[str, Path(pattern=r"^[0-9a-f]{16}$", description="a job id")]
 
 

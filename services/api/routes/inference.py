@@ -12,7 +12,7 @@ from fastapi import APIRouter, HTTPException, Query, Request, WebSocket, WebSock
 from pydantic import ValidationError
 
 from datasets.schema import ACTION_NVEC, OBS_SHAPE
-from services.api.deps import Caller, CatalogDep, JobId, Read, SessionsDep, SettingsDep, error_detail, errors, named_in, stream_caller
+from services.api.deps import Caller, CatalogDep, JobId, SessionsDep, SettingsDep, error_detail, errors, named_in, stream_caller
 from services.api.schemas import ActRequest, SessionRequest, StepRequest
 from services.errors import Gone, Invalid, NotFound, ServiceError
 from services.policy_factory import DT
@@ -21,7 +21,7 @@ from services.sessions import FRAME_BYTES, MAX_ABS_REWARD, STREAM_STEP_BYTES, ac
 router = APIRouter(tags=["inference"])
 
 
-@router.post("/v1/sessions", status_code=201, dependencies=Read, responses=errors(401, 409, 413, 422, 429))
+@router.post("/v1/sessions", status_code=201, responses=errors(401, 409, 413, 422, 429))
 def open_session(req: SessionRequest, settings: SettingsDep, sessions: SessionsDep, owner: Caller) -> dict:
     with named_in("model"):
         session = sessions.open(req.model, target_rtg=req.target_rtg, greedy=req.greedy, seed=req.seed, owner=owner)
@@ -31,7 +31,7 @@ def open_session(req: SessionRequest, settings: SettingsDep, sessions: SessionsD
                        "message": "the previous action's reward (little-endian float64), then the frame"}}
 
 
-@router.get("/v1/sessions/{session_id}", dependencies=Read, responses=errors(401, 404, 422))
+@router.get("/v1/sessions/{session_id}", responses=errors(401, 404, 422))
 def get_session(session_id: JobId, sessions: SessionsDep, owner: Caller) -> dict:
     return sessions.record(session_id, owner)
 
@@ -41,7 +41,7 @@ step_body = {"requestBody": {"required": True, "content": {
     "application/json": {"schema": StepRequest.model_json_schema()}}}}
 
 
-@router.post("/v1/sessions/{session_id}/step", dependencies=Read, openapi_extra=step_body,
+@router.post("/v1/sessions/{session_id}/step", openapi_extra=step_body,
              responses=errors(401, 404, 410, 413, 415, 422))
 async def session_step(session_id: JobId, request: Request, sessions: SessionsDep, owner: Caller,
                        reward: Annotated[float, Query(description="reward of the previous action (raw frames only)",
@@ -109,12 +109,12 @@ async def _send(websocket: WebSocket, reply: dict) -> bool:
         return False
 
 
-@router.delete("/v1/sessions/{session_id}", dependencies=Read, responses=errors(401, 404, 410, 422))
+@router.delete("/v1/sessions/{session_id}", responses=errors(401, 404, 410, 422))
 def close_session(session_id: JobId, sessions: SessionsDep, owner: Caller) -> dict:
     return sessions.close(session_id, owner=owner)
 
 
-@router.post("/v1/act", dependencies=Read, responses=errors(401, 409, 413, 422))
+@router.post("/v1/act", responses=errors(401, 409, 413, 422))
 def act(req: ActRequest, catalog: CatalogDep, sessions: SessionsDep, owner: Caller) -> dict:
     """Stateless, for debugging: a Decision Transformer's action from a whole context (concurrent ones batched)."""
     # lazy: keeps start-up fast
