@@ -209,6 +209,10 @@ class Catalog:
     def source(self, name: str, *, seed: int = 0, greedy: bool = False, target_rtg: float | str | None = "auto") -> tuple[PolicySource, dict]:
         """A picklable policy description for playing model ``name``, and facts to record with the result."""
         kind = self.model(name)["kind"]  # NotFound naming the models
+        if kind != DT and target_rtg not in ("auto", None):  # it would be ignored: only a Decision Transformer is conditioned
+            what = "the uniform-random policy" if kind == RANDOM else "an exported APPO policy"
+            raise Invalid(f"target_rtg applies to Decision Transformers only, and {name!r} is {what} (leave target_rtg out, or 'auto')",
+                          field="target_rtg")
         if kind == RANDOM:
             return random_source(seed, greedy)
         if kind == APPO:

@@ -1,7 +1,7 @@
 """The errors of a request, and how the edges (CLI, REST, job records) word an error.
 
 :class:`ServiceError` and its kinds (:class:`NotFound`, :class:`Invalid`, :class:`Conflict`,
-:class:`Unreadable`, :class:`Gone`, :class:`Busy`) are what the catalog, the sessions and the
+:class:`Unreadable`, :class:`Forbidden`, :class:`Gone`, :class:`Busy`) are what the catalog, the sessions and the
 routes raise; each kind has its HTTP status, and one handler in ``services.api.app`` turns any of
 them into the response (a ``field`` makes the detail a list naming ``['body', field]``). Beside
 them: one message helper, the root cause of a chain, and server paths made relative to
@@ -37,6 +37,12 @@ class Invalid(ServiceError, ValueError):
     """The request is not valid: 422, the detail naming where."""
 
     status = 422
+
+
+class Forbidden(ServiceError):
+    """The token may not do this to that: another token's job or schedule."""
+
+    status = 403
 
 
 class Conflict(ServiceError):

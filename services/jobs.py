@@ -142,8 +142,8 @@ class JobManager:
     def start(self) -> None:
         self._thread.start()
 
-    def submit(self, kind: str, params: dict, schedule_id: str | None = None) -> str:
-        job_id = self.store.add_job(kind, params, schedule_id)
+    def submit(self, kind: str, params: dict, schedule_id: str | None = None, owner: str | None = None) -> str:
+        job_id = self.store.add_job(kind, params, schedule_id, owner)
         self._wake.set()
         return job_id
 

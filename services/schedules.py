@@ -84,9 +84,9 @@ class Scheduler:
         """Housekeeping (e.g. expiring idle sessions) on the same scheduler."""
         self._aps.add_job(func, IntervalTrigger(seconds=seconds, timezone=UTC), id=job_id, replace_existing=True)
 
-    def add(self, spec: dict) -> dict:
+    def add(self, spec: dict, owner: str | None = None) -> dict:
         trigger_for(spec, time.time(), must_fire=True)  # refuse a bad trigger before storing it
-        schedule_id = self.store.add_schedule(spec, time.time())
+        schedule_id = self.store.add_schedule(spec, time.time(), owner)
         schedule = self.store.schedule(schedule_id)
         self._add(schedule)
         return schedule

@@ -51,9 +51,10 @@ class Store:
         self._local = threading.local()
         self._conn()  # opens this thread's connection
         self._local.conn.executescript(SCHEMA)
-        columns = {row["name"] for row in self._local.conn.execute("PRAGMA table_info(sessions)")}
-        if "owner" not in columns:  # a database from before sessions had owners
-            self._local.conn.execute("ALTER TABLE sessions ADD COLUMN owner TEXT")
+        for table in ("jobs", "schedules", "sessions"):  # a database from before these had owners
+            columns = {row["name"] for row in self._local.conn.execute(f"PRAGMA table_info({table})")}
+            if "owner" not in columns:
+                self._local.conn.execute(f"ALTER TABLE {table} ADD COLUMN owner TEXT")
 
     def _conn(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)
@@ -70,11 +71,12 @@ class Store:
             c.execute("SELECT 1").fetchone()
 
     # --- jobs ---------------------------------------------------------------------------------
-    def add_job(self, kind: str, params: dict, schedule_id: str | None = None) -> str:
+    def add_job(self, kind: str, params: dict, schedule_id: str | None = None, owner: str | None = None) -> str:
+        """A queued job; ``owner``: the id of the token that submitted it (None: the server's own, or older)."""
         job_id = new_id()
         with self._conn() as c:
-            c.execute("INSERT INTO jobs (id, kind, state, params, schedule_id, created) VALUES (?, ?, 'queued', ?, ?, ?)",
-                      (job_id, kind, json.dumps(params), schedule_id, time.time()))
+            c.execute("INSERT INTO jobs (id, kind, state, params, schedule_id, created, owner) VALUES (?, ?, 'queued', ?, ?, ?, ?)",
+                      (job_id, kind, json.dumps(params), schedule_id, time.time(), owner))
         return job_id
 
     def update_job(self, job_id: str, **fields) -> None:
@@ -130,11 +132,11 @@ class Store:
         return [_job(r) for r in rows]
 
     # --- schedules ------------------------------------------------------------------------------
-    def add_schedule(self, spec: dict, start: float) -> str:
+    def add_schedule(self, spec: dict, start: float, owner: str | None = None) -> str:
         schedule_id = new_id()
         with self._conn() as c:
-            c.execute("INSERT INTO schedules (id, spec, start, created) VALUES (?, ?, ?, ?)",
-                      (schedule_id, json.dumps(spec), start, time.time()))
+            c.execute("INSERT INTO schedules (id, spec, start, created, owner) VALUES (?, ?, ?, ?, ?)",
+                      (schedule_id, json.dumps(spec), start, time.time(), owner))
         return schedule_id
 
     def schedules(self) -> list[dict]:

@@ -22,7 +22,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import compile_path
 
 from services.api import routes
-from services.api.deps import error_detail, submit_admitted
+from services.api.deps import credentials_of, error_detail, scope_of, submit_admitted
 from services.api.routes.evaluations import evaluation_params
 from services.api.schemas import EvaluationRequest
 from services.catalog import Catalog
@@ -62,17 +62,26 @@ class _Metrics:
 
 
 class _Guard:
-    """ASGI middleware: request-body size limit (413 before the body is read) and latency metrics."""
+    """ASGI middleware: the API's bearer token and the request-body size limit, both checked before
+    the body is read (401, then 413: a client without a token learns nothing about its body), and
+    latency metrics. Which scope a route needs stays the route's (``deps.Read``, ``deps.WriteCaller``)."""
 
-    def __init__(self, app, max_body: int, metrics: _Metrics):
-        self.app, self.max_body, self.metrics = app, max_body, metrics
+    def __init__(self, app, max_body: int, metrics: _Metrics, tokens: dict[str, str]):
+        self.app, self.max_body, self.metrics, self.tokens = app, max_body, metrics, tokens
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         start = time.perf_counter()
         status = {"code": 500}
-        length = dict(scope["headers"]).get(b"content-length")
+        headers = dict(scope["headers"])
+        if scope["path"].startswith("/v1/"):
+            try:
+                scope_of(self.tokens, credentials_of(headers.get(b"authorization", b"").decode("latin-1")))
+            except HTTPException as exc:
+                await JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=exc.headers)(scope, receive, send)
+                return self._observe(scope, exc.status_code, start)
+        length = headers.get(b"content-length")
         if length is not None and (not length.isdigit() or int(length) > self.max_body):
             response = JSONResponse({"detail": _BodyTooLarge(self.max_body).detail}, status_code=413)
             await response(scope, receive, send)
@@ -163,8 +172,24 @@ async def _service_error(request: Request, exc: ServiceError):
                         headers={"Retry-After": str(retry_after)} if retry_after is not None else None)
 
 
+def _is_json(content_type: str) -> bool:
+    media = content_type.split(";")[0].strip().lower()
+    return media == "application/json" or (media.startswith("application/") and media.endswith("+json"))
+
+
 async def _validation_error(request: Request, exc: RequestValidationError):
-    detail = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in exc.errors()]
+    """422 naming each field, with two corrections. A JSON body sent as another content type (``curl
+    -d`` sends form data) is not parsed by FastAPI, which then reports a valid object as "not a
+    dictionary": that is a 415 saying which content type the route takes. A model validator's
+    message loses pydantic's "Value error, " prefix, so it reads as every other message."""
+    route = request.scope.get("route")
+    content_type = request.headers.get("content-type", "")
+    if getattr(route, "body_field", None) is not None and not _is_json(content_type) and any(
+            tuple(e.get("loc", ())) == ("body",) and e.get("type") != "missing" for e in exc.errors()):
+        got = f"'{content_type}'" if content_type else "none"
+        return JSONResponse({"detail": f"content-type must be application/json (got {got})"}, status_code=415)
+    detail = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", "").removeprefix("Value error, "), "type": e.get("type", "")}
+              for e in exc.errors()]
     return JSONResponse({"detail": detail}, status_code=422)
 
 
@@ -232,7 +257,7 @@ def resume_trainings(store: Store, catalog: Catalog, jobs: JobManager) -> None:
             continue  # registered after all
         if (catalog.models_dir / name / "model.pt").is_file():
             # not through the queue's admission: each was admitted once, and the queue empties at a restart
-            new_id = jobs.submit("training", {**job["params"], "resume": True, "resumes": job["id"]})
+            new_id = jobs.submit("training", {**job["params"], "resume": True, "resumes": job["id"]}, owner=job["owner"])
             store.update_job(job["id"], progress={**(job["progress"] or {}), "resumed_by": new_id})
             log.warning("training %s (%s) was interrupted: resumed from its checkpoint as job %s", job["id"], name, new_id)
         else:
@@ -315,7 +340,8 @@ def create_app(settings: Settings) -> FastAPI:
         params = evaluation_params(settings, catalog, EvaluationRequest(model=model, episodes=spec["episodes"],
                                                                         target_rtg=spec["target_rtg"], seed=spec["seed"]))
         try:  # the queue's one admission rule, as for a request
-            return submit_admitted(jobs, store, settings, "evaluation", params, schedule_id=schedule["id"]), model, None
+            return submit_admitted(jobs, store, settings, "evaluation", params, schedule_id=schedule["id"],
+                                   owner=schedule["owner"]), model, None
         except Busy:
             return None, model, "skipped: the job queue was full"
 
@@ -323,7 +349,7 @@ def create_app(settings: Settings) -> FastAPI:
     metrics = _Metrics(type("S", (), {"store": store, "sessions": sessions}))
     app.state.store, app.state.catalog, app.state.jobs, app.state.scheduler, app.state.sessions = store, catalog, jobs, scheduler, sessions
     app.state.settings, app.state.metrics, app.state.ready = settings, metrics, False
-    app.add_middleware(_Guard, max_body=settings.max_body_bytes, metrics=metrics)
+    app.add_middleware(_Guard, max_body=settings.max_body_bytes, metrics=metrics, tokens=settings.tokens)
 
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(ServiceError, _service_error)

@@ -1,7 +1,8 @@
 """What the routers share: the services on ``app.state`` as ``Annotated`` dependencies, the bearer-token
-scopes (``Read``, ``Write``), the ``JobId`` path type, the documented error responses (``errors``) and
-the two ways a route words a domain error (``named_in``, ``reading``), the job queue's admission and
-name reservation, and the list/get/cancel routes every kind of job has."""
+scopes (``Read``; ``Caller`` and ``WriteCaller``, which also name the calling token: the owner of a
+session, a job or a schedule), the ``JobId`` path type, the documented error responses (``errors``)
+and the two ways a route words a domain error (``named_in``, ``reading``), the job queue's admission
+and name reservation, and the list/get/cancel routes every kind of job has."""
 
 import contextlib
 import hashlib
@@ -14,7 +15,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from services.api.schemas import ErrorResponse
 from services.catalog import Catalog
-from services.errors import Conflict, Invalid, NotFound, ServiceError, Unreadable, message
+from services.errors import Conflict, Forbidden, Invalid, NotFound, ServiceError, Unreadable, message
 from services.jobs import JobManager
 from services.limits import admit_job
 from services.schedules import Scheduler
@@ -94,30 +95,48 @@ async def calling_token(settings: SettingsDep, credentials: Annotated[Optional[H
     return token_id(credentials.credentials)
 
 
+async def writing_token(settings: SettingsDep, credentials: Annotated[Optional[HTTPAuthorizationCredentials], Depends(bearer)]) -> str:
+    """The id of the caller's token, which must have write scope: the owner of the jobs and schedules it submits."""
+    await write_scope(settings, credentials)
+    return token_id(credentials.credentials)
+
+
+def check_owner(thing: str, owner: str | None, caller: str, action: str) -> None:
+    """Only the token that submitted a job or a schedule may ``action`` it (403 for another token; one
+    submitted before jobs had owners, or by the server itself, is anyone's with write scope)."""
+    if owner is not None and owner != caller:
+        raise Forbidden(f"{thing} was submitted with another token; only that token may {action} it")
+
+
+def credentials_of(authorization: str) -> Optional[HTTPAuthorizationCredentials]:
+    """An ``Authorization`` header's scheme and credentials, as ``HTTPBearer`` reads them (None without both)."""
+    scheme, _, token = authorization.partition(" ")
+    return HTTPAuthorizationCredentials(scheme=scheme, credentials=token.strip()) if scheme and token.strip() else None
+
+
 def stream_caller(settings: Settings, headers) -> str:
     """The id of the token on a WebSocket handshake's ``Authorization: Bearer`` header (read scope at
     least; the same 401s as a route's)."""
-    scheme, _, token = headers.get("authorization", "").partition(" ")
-    credentials = HTTPAuthorizationCredentials(scheme=scheme, credentials=token.strip()) if scheme and token.strip() else None
+    credentials = credentials_of(headers.get("authorization", ""))
     scope_of(settings.tokens, credentials)
     return token_id(credentials.credentials)
 
 
 Read = [Depends(read_scope)]
-Write = [Depends(write_scope)]
 Caller = Annotated[str, Depends(calling_token)]  # checks the read scope itself: a route taking it needs no Read
+WriteCaller = Annotated[str, Depends(writing_token)]  # checks the write scope itself: a route taking it needs no Write
 JobId = Annotated[str, Path(pattern=r"^[0-9a-f]{16}$", description="a job id")]
 
 
 # --- errors --------------------------------------------------------------------------------------
 ERROR_STATUSES = {
     401: "missing or unknown bearer token",
-    403: "the token's scope is 'read'; this route needs 'write'",
+    403: "the token's scope is 'read' and the route needs 'write', or the job or schedule is another token's",
     404: "no such resource",
-    409: "the name is taken, or a stored file of it (a model card, a dataset) cannot be read",
+    409: "the name is taken, a stored file of it (a model card, a dataset) cannot be read, or the job is not in a state for this (a cancel of a finished job, a continue of a running one)",
     410: "the session is closed or expired",
     413: "request body larger than settings: max_body_bytes",
-    415: "content-type is neither application/octet-stream nor application/json",
+    415: "the body's content-type is not one the route takes: application/json (a step also takes application/octet-stream)",
     422: "the request is not valid: `detail` lists each field and what is wrong",
     429: "the job queue or the session limit is full; try again later",
 }
@@ -177,12 +196,12 @@ def submit_admitted(jobs: JobManager, store: Store, settings: Settings, kind: st
 
 
 def submit_named(jobs: JobManager, store: Store, settings: Settings, kind: str, params: dict, field: str, what: str,
-                 taken: Callable[[], bool]) -> str:
+                 taken: Callable[[], bool], owner: str | None = None) -> str:
     """Check a name, admit and submit under one lock, so two requests cannot take the same name."""
     with _submitting:
         if taken():
             raise Conflict(f"{what} already exists; choose another name", field=field)
-        return submit_admitted(jobs, store, settings, kind, params)
+        return submit_admitted(jobs, store, settings, kind, params, owner=owner)
 
 
 def job_view(job: dict | None, kind: str) -> dict:
@@ -210,9 +229,14 @@ def job_routes(router: APIRouter, kind: str, collection: str, view: Callable[[di
     def get_job(job_id: JobId, store: StoreDep) -> dict:
         return view(store.job(job_id, kind))
 
-    @router.delete(f"/v1/{collection}/{{job_id}}", dependencies=Write, name=f"cancel_{kind}",
-                   responses=errors(401, 403, 404, 422))
-    def cancel_job(job_id: JobId, store: StoreDep, jobs: JobsDep) -> dict:
-        """Cancel: a rollout commits its whole episodes, a training keeps a checkpoint, an evaluation is stopped."""
-        view(store.job(job_id, kind))  # 404 if there is none
+    @router.delete(f"/v1/{collection}/{{job_id}}", name=f"cancel_{kind}", responses=errors(401, 403, 404, 409, 422))
+    def cancel_job(job_id: JobId, store: StoreDep, jobs: JobsDep, caller: WriteCaller) -> dict:
+        """Cancel a queued or running job: a rollout commits its whole episodes, a training keeps a
+        checkpoint, an evaluation is stopped. Only the token that submitted the job may (403); a job
+        that has ended already is a 409 saying how."""
+        job = store.job(job_id, kind)
+        state = view(job)["state"]  # 404 if there is none
+        check_owner(f"{kind} job {job_id}", job["owner"], caller, "cancel")
+        if state not in ACTIVE:
+            raise Conflict(f"{kind} job {job_id} has ended ({state}); only a queued or running job is cancelled")
         return view(jobs.cancel(job_id))

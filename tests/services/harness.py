@@ -21,6 +21,7 @@ REPO = Path(__file__).resolve().parents[2]
 CORRIDOR = str(Path(sys.executable).with_name("corridor"))
 WRITE = "write-token-0123456789abcdef"
 READ = "read-token-0123456789abcdef"
+OTHER_WRITE = "other-write-token-0123456789"  # a second write token: what the first submits is not its own
 
 
 def free_port() -> int:
@@ -39,7 +40,7 @@ class Server:
 
     def start(self, timeout: float = 90) -> "Server":
         env = {**os.environ, "CORRIDOR_HOME": str(self.home), "CORRIDOR_PORT": str(self.port),
-               "CORRIDOR_TOKENS": json.dumps({WRITE: "write", READ: "read"}), "CORRIDOR_POLICY_REGISTRY": str(self.registry),
+               "CORRIDOR_TOKENS": json.dumps({WRITE: "write", READ: "read", OTHER_WRITE: "write"}), "CORRIDOR_POLICY_REGISTRY": str(self.registry),
                "CORRIDOR_JOB_POLL_S": "0.2"}
         env.update({f"CORRIDOR_{k.upper()}": str(v) for k, v in self.settings.items()})
         self.home.mkdir(parents=True, exist_ok=True)

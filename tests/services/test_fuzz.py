@@ -25,7 +25,8 @@ hooks = "{hooks}"
 
 # Every check Schemathesis has (the default, named so that it stays so). Not `--checks all` on the
 # command line: that would override the per-operation exclusions below. object_level_authorization
-# needs two users who own resources (`[auth.wfc]` peers); this API has tokens with scopes, no owners.
+# needs two users who own resources (`[auth.wfc]` peers): that sessions, jobs and schedules are their
+# token's is tested with two tokens in test_limits.py and test_server.py.
 [checks]
 enabled = true
 
@@ -79,6 +80,8 @@ NOT_IN_A_SCHEMA = [
     (("body", r"frames\[\d+\]"), r"frames\[\d+\]: not valid base64"),
     (("body", "frames"), r"at most \d+ frames \(the model's context\)"),
     (("body", "actions"), r"give \d+ actions and \d+ rewards for \d+ frames"),
+    (("body", "target_rtg"), r"target_rtg applies to Decision Transformers only"),  # the model's kind, again the catalog's
+    (("query", "reward"), r"a base64 JSON step gives its reward in the body"),  # a query parameter for one content type
 ]
 
 

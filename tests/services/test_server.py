@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from harness import READ, Server, module_client, module_server, wait_for
+from harness import OTHER_WRITE, READ, Server, module_client, module_server, wait_for
 from services.policy_factory import DT
 
 pytestmark = pytest.mark.timeout(900)
@@ -53,6 +53,37 @@ def test_health_auth_and_scopes(server):
         assert reader.post("/v1/schedules", json={"model": "random", "interval_s": 60}).status_code == 403
         assert not (server.home / "datasets" / "nope").exists()
         assert "openapi" in anon.get("/openapi.json").json() and anon.get("/docs").status_code == 200
+
+
+def test_a_job_and_a_schedule_belong_to_the_token_that_submitted_them(server):
+    """Another write token may see them but neither cancel, continue nor delete them (403 naming why); the owner
+    may. A job that has ended is not cancelled again: 409 saying how it ended."""
+    with server.client() as mine, server.client(OTHER_WRITE) as theirs:
+        r = mine.post("/v1/rollouts", json={"dataset": "owned", "policy": "random", "steps": 200_000, "workers": 0,
+                                            "envs_per_worker": 1, "shard_steps": 64})
+        assert r.status_code == 202, r.text
+        job = r.json()["id"]
+        sched = mine.post("/v1/schedules", json={"model": "random", "cron": "0 3 * * *", "episodes": 2}).json()["id"]
+        try:
+            assert theirs.get(f"/v1/rollouts/{job}").status_code == 200  # visible to every token
+            refused = theirs.delete(f"/v1/rollouts/{job}")
+            assert refused.status_code == 403, refused.text
+            assert refused.json()["detail"] == f"rollout job {job} was submitted with another token; only that token may cancel it"
+            refused = theirs.delete(f"/v1/schedules/{sched}")
+            assert refused.status_code == 403 and "only that token may delete it" in refused.json()["detail"]
+            assert mine.get(f"/v1/schedules/{sched}").status_code == 200  # still there
+            assert mine.get(f"/v1/rollouts/{job}").json()["state"] in ("queued", "running")
+            assert mine.delete(f"/v1/rollouts/{job}").status_code == 200
+            ended = wait_for(mine, f"/v1/rollouts/{job}")
+            assert ended["state"] == "cancelled", ended
+            again = mine.delete(f"/v1/rollouts/{job}")
+            assert again.status_code == 409 and again.json()["detail"] == (f"rollout job {job} has ended (cancelled); "
+                                                                           "only a queued or running job is cancelled")
+            refused = theirs.post(f"/v1/rollouts/{job}/continue")
+            assert refused.status_code == 403 and "only that token may continue it" in refused.json()["detail"]
+        finally:
+            mine.delete(f"/v1/rollouts/{job}")
+            assert mine.delete(f"/v1/schedules/{sched}").status_code in (204, 404)
 
 
 def test_rollout_job_writes_a_valid_dataset(api, dataset, server):

@@ -143,20 +143,69 @@ def test_no_coercion_between_json_types(api, route, body, field):
 
 def test_an_integer_stands_for_a_number_and_an_integral_number_for_an_integer(server):
     with server.client(READ) as c:
-        r = c.post("/v1/sessions", json={"model": "random", "target_rtg": 4, "seed": 3.0})
+        r = c.post("/v1/sessions", json={"model": "random", "seed": 3.0})
         assert r.status_code == 201, r.text
         assert c.delete(f"/v1/sessions/{r.json()['id']}").status_code == 200
         assert refused(c.post("/v1/sessions", json={"model": "random", "seed": 3.5}), "seed")
     with server.client() as c:
-        r = c.post("/v1/schedules", json={"model": "random", "interval_s": 3600, "target_rtg": 4, "episodes": 2.0})
+        r = c.post("/v1/schedules", json={"model": "random", "interval_s": 3600, "episodes": 2.0})
         assert r.status_code == 201, r.text
         body = r.json()
-        assert (body["interval_s"], body["target_rtg"], body["episodes"]) == (3600.0, 4.0, 2) and isinstance(body["episodes"], int)
+        assert (body["interval_s"], body["episodes"]) == (3600.0, 2) and isinstance(body["episodes"], int)
         assert c.delete(f"/v1/schedules/{body['id']}").status_code == 204
 
     with server.client() as c:  # 1e9 is the integer 10**9: past max_rollout_steps, refused by the route, not as a type
         assert any("max_rollout_steps" in m for m in refused(c.post("/v1/rollouts", json={"dataset": "x2", "policy": "random",
                                                                                          "steps": 1e9}), "steps"))
+
+
+def test_a_json_body_sent_as_another_content_type_is_a_415_naming_json(api):
+    """FastAPI leaves a body of another content type unparsed (``curl -d`` sends form data); the request is
+    not "not an object" (the 422 it would get) but of the wrong type."""
+    body = '{"dataset": "x4", "policy": "random", "steps": 40}'
+    for ctype in ("application/x-www-form-urlencoded", "text/plain"):
+        r = api.post("/v1/rollouts", content=body, headers={"content-type": ctype})
+        assert (r.status_code, r.json()) == (415, {"detail": f"content-type must be application/json (got '{ctype}')"})
+    r = api.post("/v1/sessions", content='{"model": "random"}')
+    assert (r.status_code, r.json()) == (415, {"detail": "content-type must be application/json (got none)"})
+    assert refused(api.post("/v1/rollouts", content="", headers={"content-type": "text/plain"}))  # no body at all: missing
+
+
+def test_a_request_without_a_valid_token_is_refused_before_its_body_is_read(server):
+    with server.client(None) as anon, server.client("not-a-token-at-all") as bad:
+        r = anon.post("/v1/rollouts", content="{", headers={"content-type": "application/json"})  # not JSON: no 422 for it
+        assert r.status_code == 401 and "bearer token" in r.json()["detail"] and r.headers["www-authenticate"] == "Bearer"
+        r = bad.post("/v1/trainings", content=b"0" * (4 * 2**20 + 1), headers={"content-type": "application/json"})
+        assert (r.status_code, r.json()) == (401, {"detail": "unknown bearer token"})  # before the body's size, too
+
+
+@pytest.mark.parametrize("model, what", [("random", "the uniform-random policy"), ("tiny-expert", "an exported APPO policy")])
+def test_target_rtg_is_refused_for_a_model_that_takes_none(api, model, what):
+    expected = [f"target_rtg applies to Decision Transformers only, and {model!r} is {what} (leave target_rtg out, or 'auto')"]
+    for route, body in (("/v1/sessions", {}), ("/v1/evaluations", {"episodes": 1}), ("/v1/schedules", {"episodes": 1, "cron": "0 3 * * *"})):
+        assert refused(api.post(route, json={"model": model, "target_rtg": 5, **body}), "target_rtg") == expected, route
+    assert api.get("/v1/evaluations").json() == [] and api.get("/v1/schedules").json() == []
+
+
+def test_an_unknown_models_evaluations_are_a_404_naming_the_models(api):
+    r = api.get("/v1/models/nosuch/evaluations")
+    assert r.status_code == 404 and r.json()["detail"].startswith("unknown model 'nosuch'; models: ")
+    assert api.get("/v1/models/random/evaluations").json() == []
+
+
+def test_a_json_step_takes_its_reward_in_the_body_not_the_query(api):
+    sid = api.post("/v1/sessions", json={"model": "random"}).json()["id"]
+    try:
+        step = {"frame": base64.b64encode(bytes(27648)).decode(), "reward": 0.5}
+        msgs = refused(api.post(f"/v1/sessions/{sid}/step", params={"reward": 1.0}, json=step), "reward")
+        assert msgs == ["a base64 JSON step gives its reward in the body ({'frame': ..., 'reward': ...}); the query's reward is for raw frames"]
+        assert api.post(f"/v1/sessions/{sid}/step", json=step).json()["step"] == 0
+    finally:
+        api.delete(f"/v1/sessions/{sid}")
+
+
+def test_a_model_validators_message_reads_as_every_other(api):
+    assert refused(api.post("/v1/schedules", json={"cron": "0 3 * * *"})) == ["give exactly one of model and latest_variant"]
 
 
 def test_a_rollout_beyond_the_settings_is_refused_and_documented(api, openapi):
@@ -178,9 +227,11 @@ def test_a_cron_that_never_fires_is_refused_on_cron(api):
 
 # --- 3. the documented error responses, one schema ---------------------------------------------
 ERRORS = {  # representative routes: what each can answer besides its success
-    ("post", "/v1/trainings"): {"401", "403", "409", "413", "422", "429"},
-    ("post", "/v1/rollouts"): {"401", "403", "409", "413", "422", "429"},
-    ("post", "/v1/sessions"): {"401", "409", "413", "422", "429"},
+    ("post", "/v1/trainings"): {"401", "403", "409", "413", "415", "422", "429"},
+    ("post", "/v1/rollouts"): {"401", "403", "409", "413", "415", "422", "429"},
+    ("post", "/v1/sessions"): {"401", "409", "413", "415", "422", "429"},
+    ("delete", "/v1/rollouts/{job_id}"): {"401", "403", "404", "409", "422"},
+    ("get", "/v1/models/{name}/evaluations"): {"401", "404", "409", "422"},
     ("post", "/v1/sessions/{session_id}/step"): {"401", "404", "410", "413", "415", "422"},
     ("delete", "/v1/schedules/{schedule_id}"): {"401", "403", "404", "422"},
     ("get", "/v1/models/{name}"): {"401", "404", "409", "422"},

@@ -9,7 +9,7 @@ from typing import Annotated
 from fastapi import APIRouter, Path
 from fastapi.responses import FileResponse
 
-from services.api.deps import (CatalogDep, JobId, JobsDep, Read, SettingsDep, StoreDep, Write, errors, job_routes, job_view,
+from services.api.deps import (CatalogDep, JobId, JobsDep, Read, SettingsDep, StoreDep, WriteCaller, errors, job_routes, job_view,
                                named_in, submit_admitted)
 from services.api.schemas import AnalysisRequest
 from services.errors import Invalid, NotFound
@@ -28,8 +28,9 @@ def analysis_view(job: dict | None) -> dict:
 job_routes(router, "analysis", "analyses", analysis_view)
 
 
-@router.post("/v1/analyses", status_code=202, dependencies=Write, responses=errors(401, 403, 409, 413, 422, 429))
-def create_analysis(req: AnalysisRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep, jobs: JobsDep) -> dict:
+@router.post("/v1/analyses", status_code=202, responses=errors(401, 403, 409, 413, 415, 422, 429))
+def create_analysis(req: AnalysisRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep, jobs: JobsDep,
+                    owner: WriteCaller) -> dict:
     """Play ``episodes`` seeded episodes with a Decision Transformer and record its attention."""
     with named_in("model"):
         source, facts = catalog.source(req.model, seed=req.seed, greedy=True, target_rtg=req.target_rtg)
@@ -43,7 +44,7 @@ def create_analysis(req: AnalysisRequest, settings: SettingsDep, catalog: Catalo
     out = settings.home / "analyses" / secrets.token_hex(8)
     params = {"request": req.model_dump(), "run_dir": source.name, "model": req.model, "out": str(out), "target_rtg": facts["target_rtg"],
               "episodes": req.episodes, "seed": req.seed, "heatmap_steps": heatmap_steps}
-    return analysis_view(store.job(submit_admitted(jobs, store, settings, "analysis", params)))
+    return analysis_view(store.job(submit_admitted(jobs, store, settings, "analysis", params, owner=owner)))
 
 
 @router.get("/v1/analyses/{job_id}/files/{path:path}", dependencies=Read, responses=errors(401, 404, 422))

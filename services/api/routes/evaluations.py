@@ -6,7 +6,7 @@ import secrets
 
 from fastapi import APIRouter
 
-from services.api.deps import CatalogDep, JobsDep, SettingsDep, StoreDep, Write, errors, job_routes, job_view, named_in, submit_admitted
+from services.api.deps import CatalogDep, JobsDep, SettingsDep, StoreDep, WriteCaller, errors, job_routes, job_view, named_in, submit_admitted
 from services.api.schemas import EvaluationRequest
 from services.catalog import Catalog
 from services.limits import EVAL_ENVS_PER_WORKER, check_episodes
@@ -34,7 +34,8 @@ def evaluation_view(job: dict | None) -> dict:
 job_routes(router, "evaluation", "evaluations", evaluation_view)
 
 
-@router.post("/v1/evaluations", status_code=202, dependencies=Write, responses=errors(401, 403, 409, 413, 422, 429))
-def create_evaluation(req: EvaluationRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep, jobs: JobsDep) -> dict:
+@router.post("/v1/evaluations", status_code=202, responses=errors(401, 403, 409, 413, 415, 422, 429))
+def create_evaluation(req: EvaluationRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep, jobs: JobsDep,
+                      owner: WriteCaller) -> dict:
     params = evaluation_params(settings, catalog, req)
-    return evaluation_view(store.job(submit_admitted(jobs, store, settings, "evaluation", params)))
+    return evaluation_view(store.job(submit_admitted(jobs, store, settings, "evaluation", params, owner=owner)))

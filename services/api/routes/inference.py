@@ -5,7 +5,7 @@ does not exist (404)."""
 
 import base64
 import binascii
-from typing import Annotated
+from typing import Annotated, Optional
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
@@ -21,7 +21,7 @@ from services.sessions import FRAME_BYTES, MAX_ABS_REWARD, STREAM_STEP_BYTES, ac
 router = APIRouter(tags=["inference"])
 
 
-@router.post("/v1/sessions", status_code=201, responses=errors(401, 409, 413, 422, 429))
+@router.post("/v1/sessions", status_code=201, responses=errors(401, 409, 413, 415, 422, 429))
 def open_session(req: SessionRequest, settings: SettingsDep, sessions: SessionsDep, owner: Caller) -> dict:
     with named_in("model"):
         session = sessions.open(req.model, target_rtg=req.target_rtg, greedy=req.greedy, seed=req.seed, owner=owner)
@@ -44,15 +44,18 @@ step_body = {"requestBody": {"required": True, "content": {
 @router.post("/v1/sessions/{session_id}/step", openapi_extra=step_body,
              responses=errors(401, 404, 410, 413, 415, 422))
 async def session_step(session_id: JobId, request: Request, sessions: SessionsDep, owner: Caller,
-                       reward: Annotated[float, Query(description="reward of the previous action (raw frames only)",
-                                                      allow_inf_nan=False, ge=-MAX_ABS_REWARD, le=MAX_ABS_REWARD)] = 0.0) -> dict:
+                       reward: Annotated[Optional[float], Query(description="reward of the previous action (raw frames only; default 0)",
+                                                                allow_inf_nan=False, ge=-MAX_ABS_REWARD, le=MAX_ABS_REWARD)] = None) -> dict:
     """One frame in (raw 27,648 bytes as application/octet-stream, or base64 JSON), the action out."""
     sessions.get(session_id, owner)  # 404 (not this token's) or 410 before the frame is read
     body = await request.body()
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype == "application/octet-stream":
-        frame = decode_frame(body)
+        frame, reward = decode_frame(body), reward or 0.0
     elif ctype == "application/json":
+        if reward is not None:  # it would be ignored: a JSON step carries its reward in the body
+            raise HTTPException(422, [{"loc": ["query", "reward"], "msg": "a base64 JSON step gives its reward in the body "
+                                       "({'frame': ..., 'reward': ...}); the query's reward is for raw frames", "type": "value_error"}])
         try:
             step = StepRequest.model_validate_json(body)
         except ValidationError as exc:  # the same detail as every other 422: a list of where and what
@@ -114,7 +117,7 @@ def close_session(session_id: JobId, sessions: SessionsDep, owner: Caller) -> di
     return sessions.close(session_id, owner=owner)
 
 
-@router.post("/v1/act", responses=errors(401, 409, 413, 422))
+@router.post("/v1/act", responses=errors(401, 409, 413, 415, 422))
 def act(req: ActRequest, catalog: CatalogDep, sessions: SessionsDep, owner: Caller) -> dict:
     """Stateless, for debugging: a Decision Transformer's action from a whole context (concurrent ones batched)."""
     # lazy: keeps start-up fast

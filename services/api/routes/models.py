@@ -22,7 +22,12 @@ def get_model(name: Annotated[str, Path(pattern=NAME_PATTERN)], catalog: Catalog
         return catalog.model(name)
 
 
-@router.get("/v1/models/{name}/evaluations", dependencies=Read, responses=errors(401, 422))
-def model_evaluations(name: Annotated[str, Path(pattern=NAME_PATTERN)], store: StoreDep) -> list[dict]:
-    """Every evaluation of this model (requested or scheduled), newest first."""
-    return [evaluation_view(j) for j in store.jobs("evaluation", limit=10_000) if j["params"]["request"]["model"] == name]
+@router.get("/v1/models/{name}/evaluations", dependencies=Read, responses=errors(401, 404, 409, 422))
+def model_evaluations(name: Annotated[str, Path(pattern=NAME_PATTERN)], store: StoreDep, catalog: CatalogDep) -> list[dict]:
+    """Every evaluation of this model (requested or scheduled), newest first; 404 for a name that is
+    neither a model nor the model of any evaluation."""
+    evaluations = [evaluation_view(j) for j in store.jobs("evaluation", limit=10_000) if j["params"]["request"]["model"] == name]
+    if not evaluations:
+        with reading("model", name):
+            catalog.model(name)  # NotFound naming the models
+    return evaluations

@@ -3,8 +3,8 @@ one into its dataset, and list, get and cancel rollouts."""
 
 from fastapi import APIRouter
 
-from services.api.deps import (CatalogDep, JobId, JobsDep, SettingsDep, StoreDep, Write, active_names, errors, job_routes, job_view,
-                               submit_named)
+from services.api.deps import (CatalogDep, JobId, JobsDep, SettingsDep, StoreDep, WriteCaller, active_names, check_owner, errors,
+                               job_routes, job_view, submit_named)
 from services.api.schemas import RolloutRequest
 from services.errors import Conflict, Invalid
 from services.limits import check_rollout
@@ -23,8 +23,9 @@ def rollout_view(job: dict | None) -> dict:
     return view
 
 
-@router.post("/v1/rollouts", status_code=202, dependencies=Write, responses=errors(401, 403, 409, 413, 422, 429))
-def create_rollout(req: RolloutRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep, jobs: JobsDep) -> dict:
+@router.post("/v1/rollouts", status_code=202, responses=errors(401, 403, 409, 413, 415, 422, 429))
+def create_rollout(req: RolloutRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep, jobs: JobsDep,
+                   owner: WriteCaller) -> dict:
     check_rollout(settings, req.steps, req.workers, req.envs_per_worker)
     if req.policy != RANDOM and req.policy not in catalog.registry.names():
         raise Invalid(f"unknown policy {req.policy!r}; choose one of {', '.join(catalog.registry.names() + [RANDOM])}", field="policy")
@@ -32,17 +33,19 @@ def create_rollout(req: RolloutRequest, settings: SettingsDep, catalog: CatalogD
     params = {"request": req.model_dump(), **req.model_dump(), "out": str(out), "ray_address": settings.ray_address,
               "registry": str(catalog.registry.root)}
     job_id = submit_named(jobs, store, settings, "rollout", params, "dataset", f"dataset {req.dataset!r}",
-                          lambda: out.exists() or req.dataset in active_names(store, "rollout", "dataset"))
+                          lambda: out.exists() or req.dataset in active_names(store, "rollout", "dataset"), owner=owner)
     return rollout_view(store.job(job_id))
 
 
-@router.post("/v1/rollouts/{job_id}/continue", status_code=202, dependencies=Write, responses=errors(401, 403, 404, 409, 422, 429))
-def continue_rollout(job_id: JobId, settings: SettingsDep, catalog: CatalogDep, store: StoreDep, jobs: JobsDep) -> dict:
+@router.post("/v1/rollouts/{job_id}/continue", status_code=202, responses=errors(401, 403, 404, 409, 422, 429))
+def continue_rollout(job_id: JobId, settings: SettingsDep, catalog: CatalogDep, store: StoreDep, jobs: JobsDep,
+                     owner: WriteCaller) -> dict:
     """Continue an interrupted (or cancelled) rollout into its dataset: every shard it committed is
     kept, and a new job adds whole episodes, from new seed streams into new shard files, until the
     request's ``steps`` are committed in all. Its progress counts the dataset's steps."""
     job = store.job(job_id, "rollout")
     old = rollout_view(job)  # 404 if there is none
+    check_owner(f"rollout {job_id}", job["owner"], owner, "continue")
     if old["state"] not in ("interrupted", "cancelled"):
         raise Conflict(f"rollout {job_id} is {old['state']}; only an interrupted or cancelled rollout is continued")
     if (job["progress"] or {}).get("continued_by"):
@@ -52,7 +55,7 @@ def continue_rollout(job_id: JobId, settings: SettingsDep, catalog: CatalogDep, 
     catalog.dataset_path(req.dataset)  # 404 if it never got a manifest
     params = {**job["params"], "continues": job_id}
     new_id = submit_named(jobs, store, settings, "rollout", params, "dataset", f"a rollout into dataset {req.dataset!r}",
-                          lambda: req.dataset in active_names(store, "rollout", "dataset"))
+                          lambda: req.dataset in active_names(store, "rollout", "dataset"), owner=owner)
     store.update_job(job_id, progress={**(job["progress"] or {}), "continued_by": new_id})
     return rollout_view(store.job(new_id))
 

@@ -3,7 +3,7 @@ of the newest model of a variant), each shown with its runs."""
 
 from fastapi import APIRouter, Response
 
-from services.api.deps import CatalogDep, JobId, Read, SchedulerDep, SettingsDep, StoreDep, Write, errors, named_in
+from services.api.deps import CatalogDep, JobId, Read, SchedulerDep, SettingsDep, StoreDep, WriteCaller, check_owner, errors, named_in
 from services.api.schemas import ScheduleRequest
 from services.errors import Invalid, NotFound
 from services.limits import check_episodes, check_schedules
@@ -26,17 +26,17 @@ def schedule_view(store: Store, scheduler: Scheduler, schedule: dict | None) -> 
             "runs": runs}
 
 
-@router.post("/v1/schedules", status_code=201, dependencies=Write, responses=errors(401, 403, 409, 413, 422))
+@router.post("/v1/schedules", status_code=201, responses=errors(401, 403, 409, 413, 415, 422))
 def create_schedule(req: ScheduleRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep,
-                    scheduler: SchedulerDep) -> dict:
+                    scheduler: SchedulerDep, owner: WriteCaller) -> dict:
     if req.interval_s is not None and req.interval_s < settings.min_schedule_interval_s:
         raise Invalid(f"at least {settings.min_schedule_interval_s} s (settings: min_schedule_interval_s)", field="interval_s")
     check_episodes(settings, req.episodes)
     check_schedules(settings, len(store.schedules()))
     if req.model is not None:
-        with named_in("model"):
-            catalog.model(req.model)
-    return schedule_view(store, scheduler, scheduler.add(req.model_dump()))
+        with named_in("model"):  # its firings' evaluations, checked now (a model that takes no target_rtg, say)
+            catalog.source(req.model, target_rtg=req.target_rtg)
+    return schedule_view(store, scheduler, scheduler.add(req.model_dump(), owner))
 
 
 @router.get("/v1/schedules", dependencies=Read, responses=errors(401))
@@ -49,8 +49,12 @@ def get_schedule(schedule_id: JobId, store: StoreDep, scheduler: SchedulerDep) -
     return schedule_view(store, scheduler, store.schedule(schedule_id))
 
 
-@router.delete("/v1/schedules/{schedule_id}", status_code=204, dependencies=Write, responses=errors(401, 403, 404, 422))
-def delete_schedule(schedule_id: JobId, scheduler: SchedulerDep) -> Response:
+@router.delete("/v1/schedules/{schedule_id}", status_code=204, responses=errors(401, 403, 404, 422))
+def delete_schedule(schedule_id: JobId, store: StoreDep, scheduler: SchedulerDep, caller: WriteCaller) -> Response:
+    """Delete a schedule: only the token that made it may (403); its past firings' jobs stay."""
+    schedule = store.schedule(schedule_id)
+    if schedule is not None:
+        check_owner(f"schedule {schedule_id}", schedule["owner"], caller, "delete")
     if not scheduler.remove(schedule_id):
         raise NotFound("no schedule with that id")
     return Response(status_code=204)

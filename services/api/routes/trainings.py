@@ -7,7 +7,7 @@ import secrets
 
 from fastapi import APIRouter
 
-from services.api.deps import (CatalogDep, JobsDep, SettingsDep, StoreDep, Write, active_names, errors, job_routes, job_view,
+from services.api.deps import (CatalogDep, JobsDep, SettingsDep, StoreDep, WriteCaller, active_names, errors, job_routes, job_view,
                                named_in, submit_named)
 from services.api.schemas import TrainingRequest
 
@@ -20,8 +20,9 @@ def training_view(job: dict | None) -> dict:
     return view
 
 
-@router.post("/v1/trainings", status_code=202, dependencies=Write, responses=errors(401, 403, 409, 413, 422, 429))
-def create_training(req: TrainingRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep, jobs: JobsDep) -> dict:
+@router.post("/v1/trainings", status_code=202, responses=errors(401, 403, 409, 413, 415, 422, 429))
+def create_training(req: TrainingRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep, jobs: JobsDep,
+                    owner: WriteCaller) -> dict:
     with named_in("dataset"):
         data = catalog.dataset_path(req.dataset)
     name = req.name or f"{req.variant}-{req.pe}-{secrets.token_hex(3)}"
@@ -29,7 +30,7 @@ def create_training(req: TrainingRequest, settings: SettingsDep, catalog: Catalo
               "data": str(data), "out": str(catalog.models_dir / name)}
     job_id = submit_named(jobs, store, settings, "training", params, "name", f"model {name!r}",
                           lambda: (catalog.models_dir / name).exists() or name in catalog.model_names()
-                          or name in active_names(store, "training", "name"))
+                          or name in active_names(store, "training", "name"), owner=owner)
     return training_view(store.job(job_id))
 
 
