@@ -334,7 +334,10 @@ class DatasetWriter:
         compression_kwargs(codec, level)  # validates the codec name
         if (directory / MANIFEST_NAME).exists():
             raise DatasetError(f"{directory / MANIFEST_NAME}: a dataset already exists here; choose a new directory")
-        directory.mkdir(parents=True, exist_ok=True)
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:  # a file there, or a place this process cannot write
+            raise DatasetError(f"{directory}: cannot create the dataset directory ({exc.strerror or exc})") from None
         manifest = Manifest(
             env=env,
             policy=policy,

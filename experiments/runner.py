@@ -354,6 +354,10 @@ def _run_on_ray(config: RunnerConfig, jobs: list[RunJob], land, outcome: dict, o
 
     previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
+        gpus = ray.cluster_resources().get("GPU", 0)
+        if config.gpus_per_run > gpus:  # Ray would hold every run for GPUs that never come
+            raise ValueError(f"gpus-per-run {config.gpus_per_run:g}, but the Ray cluster has {gpus:g} GPU(s)"
+                             f"{f' ({config.address})' if config.address else ' here'}; pass --gpus-per-run 0 or a cluster with GPUs")
         task = ray.remote(train_and_evaluate).options(
             num_cpus=config.threads_per_run, num_gpus=config.gpus_per_run, max_retries=MAX_RETRIES, retry_exceptions=False)
         pending = {}

@@ -77,11 +77,14 @@ def dt_source(run_dir: Path, data: dict, *, name: str, variant: str, pe: str, se
 
 
 def read_run(run_dir: Path) -> tuple[dict, object]:
-    """A training run's data.json and config; FileNotFoundError/ValueError if it is not one."""
+    """A training run's data.json and config; ValueError naming the file if it is not one."""
     from training.train import load_model_cached
 
     _, cfg = load_model_cached(Path(run_dir) / "model.pt")
-    data = json.loads((Path(run_dir) / "data.json").read_text())
+    try:
+        data = json.loads((Path(run_dir) / "data.json").read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{run_dir}: no data.json beside model.pt: not a run directory written by `corridor train`") from None
     return data, cfg
 
 

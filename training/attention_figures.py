@@ -24,6 +24,7 @@ from typing import Callable
 import numpy as np
 
 SUMMARY = "summary.json"
+SUMMARY_KEYS = ("model", "variant", "pe", "types", "value_contributions", "rollout")  # what `compare` reads of a summary
 
 
 @dataclasses.dataclass(frozen=True)
@@ -265,7 +266,14 @@ def compare(analyses: list[Path], out: Path) -> dict:
         path = Path(d) / SUMMARY
         if not path.is_file():
             raise FileNotFoundError(f"{path}: not an analysis directory (write one with `corridor attention --out`)")
-        summaries.append(json.loads(path.read_text()))
+        try:
+            summary = json.loads(path.read_text())
+        except ValueError as exc:
+            raise ValueError(f"{path}: not valid JSON ({exc}); write the analysis again with `corridor attention --out`") from None
+        missing = [k for k in SUMMARY_KEYS if k not in summary] if isinstance(summary, dict) else list(SUMMARY_KEYS)
+        if missing:
+            raise ValueError(f"{path}: lacks {', '.join(missing)}: not a summary written by `corridor attention`")
+        summaries.append(summary)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     groups = ["rtg", "state", "actions"]

@@ -81,6 +81,9 @@ class ModelConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.d_model % self.n_head:
             raise ValueError(f"d_model {self.d_model} is not divisible by n_head {self.n_head}")
+        for name in ("embd_pdrop", "resid_pdrop", "attn_pdrop"):
+            if not 0 <= getattr(self, name) < 1:
+                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
 
     @property
     def action_tokens(self) -> int:
@@ -189,6 +192,11 @@ class TrainConfig:
         for name in ("batch_size", "epochs", "max_timesteps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not (0 < self.learning_rate <= 1 and 0 <= self.weight_decay <= 1 and 0 < self.grad_clip and self.warmup >= 0):
+            raise ValueError(f"learning_rate must be in (0, 1], weight_decay in [0, 1], grad_clip > 0 and warmup >= 0; got "
+                             f"{self.learning_rate}, {self.weight_decay}, {self.grad_clip}, {self.warmup}")
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            raise ValueError(f"betas must be two numbers in [0, 1), got {self.betas}")
         if self.batch_size * self.model.context_len > MAX_BATCH_STEPS:
             raise ValueError(f"batch_size x context_len is {self.batch_size} x {self.model.context_len} steps per batch; "
                              f"at most {MAX_BATCH_STEPS}")

@@ -22,6 +22,7 @@ import dataclasses
 import json
 import logging
 import math
+import pickle
 import signal
 import threading
 import time
@@ -51,6 +52,9 @@ DEFAULT_CHECKPOINT_EVERY_S = 300.0
 def resolve_device(device: str) -> torch.device:
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        why = "it is a CPU-only build" if not torch.backends.cuda.is_built() else "it sees no CUDA device"
+        raise ValueError(f"device {device!r}, but this torch cannot run CUDA ({why}); use device 'cpu' or 'auto'")
     return torch.device(device)
 
 
@@ -343,10 +347,22 @@ def read_curve(path: Path) -> list[dict]:
 
 
 def load_model(path: Path, device: str = "cpu") -> tuple[DecisionTransformer, TrainConfig]:
-    saved = torch.load(Path(path), map_location=device, weights_only=True)
-    config = config_from_json(json.loads(saved["config"]))
-    model = DecisionTransformer(config.model)
-    model.load_state_dict(saved["model"])
+    """A training run's checkpoint -> (model in eval mode, its config). ValueError naming the file for one
+    that is not such a checkpoint (another file, a damaged or empty one, another torch file)."""
+    try:
+        saved = torch.load(Path(path), map_location=device, weights_only=True)
+        config = config_from_json(json.loads(saved["config"]))
+        model = DecisionTransformer(config.model)
+        model.load_state_dict(saved["model"])
+    except pickle.UnpicklingError:  # torch's own message is about weights_only, not the file
+        raise ValueError(f"{path}: not a checkpoint written by `corridor train` (not a torch file of tensors)") from None
+    except EOFError:
+        raise ValueError(f"{path}: not a checkpoint written by `corridor train` (empty, or cut short)") from None
+    except KeyError as exc:
+        raise ValueError(f"{path}: not a checkpoint written by `corridor train` (it has no {exc} entry)") from None
+    except (RuntimeError, IndexError, TypeError, ValueError) as exc:
+        why = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"{path}: not a checkpoint written by `corridor train` ({why})") from None
     model.eval()
     return model, config
 

@@ -84,6 +84,6 @@ def attention_compare(
 
     try:
         result = compare(analyses, out)
-    except FileNotFoundError as exc:
+    except (FileNotFoundError, ValueError) as exc:
         fail(str(exc), 2)
     typer.echo(f"compared {', '.join(result['models'])} -> {out}")

@@ -109,7 +109,10 @@ def dataset_actions(
     except DatasetError as exc:
         fail(str(exc))
     if out is not None:
-        write_report(result, out)
+        try:
+            write_report(result, out)
+        except OSError as exc:  # a file there, or a place this process cannot write
+            fail(f"{out}: cannot write the report there ({exc.strerror or exc})", 2)
     if as_json:
         typer.echo(json.dumps(result, indent=1))
         return
@@ -139,6 +142,7 @@ def dataset_export(
     out: Annotated[Path, typer.Option(help="root folder of exported datasets (MINARI_DATASETS_PATH)")],
     dataset_id: Annotated[str, typer.Option(help="Minari id, e.g. corridor/deadly-corridor-random-v0")],
     format: Annotated[ExportFormat, typer.Option(help="export format")] = ExportFormat.minari,
+    verify_checksums: Annotated[bool, typer.Option(help="check every shard's SHA-256 against the manifest before exporting")] = True,
 ) -> None:
     """Write the dataset in another library's format (Minari's HDF5 layout)."""
     # lazy
@@ -147,7 +151,7 @@ def dataset_export(
     from workers.env import gym_env_spec
 
     try:
-        with TrajectoryDataset.open(directory) as ds:
+        with TrajectoryDataset.open(directory, verify_checksums=verify_checksums) as ds:
             if ds.manifest.env.get("id") != gym_env_spec()["id"]:
                 fail(f"{directory}: made in env {ds.manifest.env.get('id')!r}; this corridor exports {gym_env_spec()['id']!r} only")
             path = export_minari(ds, out, dataset_id, env_spec=json.dumps(gym_env_spec()))

@@ -43,8 +43,10 @@ def eval_cmd(
 
         result = evaluate_parallel(source, episodes, seed=seed, workers=min(workers, machine_cores()), num_envs=envs,
                                    record=record)
-    except (ValueError, KeyError) as exc:
+    except KeyError as exc:  # no such model
         fail(message(exc) + " (a model is a training run directory, 'random' or an exported policy name)", 2)
+    except ValueError as exc:
+        fail(message(exc), 2)
     if record:
         from workers.replay import write_recordings  # lazy
 

@@ -101,7 +101,7 @@ def experiment_run(
         config = _runner_config(name, data, runs, results, recipes, preset=preset, episodes=episodes, eval_workers=eval_workers,
                                 envs=envs, teacher=teacher or None, registry=registry, max_seeds=max_seeds,
                                 checkpoint_every=checkpoint_every, combos=parse_combos(combos),
-                                parallel=parallel or (1 if address else default_parallel()),
+                                parallel=parallel if parallel is not None else (1 if address else default_parallel()),
                                 address=address, threads=threads, gpus_per_run=gpus_per_run)
         outcome = run_experiment(config, on_event=lambda msg: typer.echo(msg))
         write_index(results, experiments(recipes or RECIPES))
@@ -122,7 +122,7 @@ def experiment_status(
     results: Results = Path("results"),
     runs: Annotated[Optional[Path], typer.Option(help="checkpoints root (default runs/experiments; a run's folder is <runs>/<name>/<run>)")] = None,
     preset: Preset = "cpu",
-    parallel: Annotated[int, typer.Option(help="runs at once, for the time left")] = 1,
+    parallel: Annotated[int, typer.Option(min=1, help="runs at once, for the time left")] = 1,
     recipes: Recipes = None,
     data: Annotated[Optional[Path], typer.Option(help="the regime's dataset, for the runs' length where no result of "
                                                       "the regime says it yet (one experiment only)")] = None,
@@ -159,6 +159,8 @@ def experiment_report(
     from experiments.recipes import experiments
     from experiments.report import write_index
 
+    if not results.is_dir():
+        fail(f"{results}: no such results folder (it holds <experiment>/runs/*.json)", 2)
     try:
         index = write_index(results, experiments(recipes or RECIPES))
     except (ValueError, KeyError) as exc:

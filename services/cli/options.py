@@ -39,11 +39,22 @@ Results = Annotated[Path, typer.Option(help="results root: one JSON per run unde
 # playing episodes
 RayAddress = Annotated[Optional[str], typer.Option(help="join this Ray cluster instead of starting a local one")]
 Greedy = Annotated[bool, typer.Option(help="argmax sub-actions instead of sampling")]
-Episodes = Annotated[int, typer.Option(help="episodes to play")]
+Episodes = Annotated[int, typer.Option(min=1, help="episodes to play")]
 EvalSeed = Annotated[int, typer.Option(help="evaluation seed (fixes every episode's engine seed; "
                                             "the same episodes as `corridor eval --seed`)")]
-EvalEnvs = Annotated[int, typer.Option(help="environments stepped together per evaluation process")]
-TargetRtg = Annotated[str, typer.Option(help="initial return-to-go, or 'auto' (the training data's best return)")]
+EvalEnvs = Annotated[int, typer.Option(min=1, help="environments stepped together per evaluation process")]
+
+
+def _target_rtg(value: str) -> str:
+    try:
+        if value != "auto":
+            float(value)
+    except ValueError:
+        raise typer.BadParameter(f"a number or 'auto', got {value!r}") from None
+    return value
+
+
+TargetRtg = Annotated[str, typer.Option(callback=_target_rtg, help="initial return-to-go, or 'auto' (the training data's best return)")]
 
 # training
 Preset = Annotated[PresetName, typer.Option(help="hyperparameter preset (README: Decision Transformers)")]

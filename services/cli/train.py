@@ -30,18 +30,27 @@ def train_dt(
     n_head: Annotated[Optional[int], typer.Option(help="override: attention heads")] = None,
     d_model: Annotated[Optional[int], typer.Option(help="override: token width")] = None,
     context_len: Annotated[Optional[int], typer.Option(help="override: K steps per window")] = None,
+    max_timestep: Annotated[Optional[int], typer.Option(help="override: size of the global timestep embedding")] = None,
+    embd_pdrop: Annotated[Optional[float], typer.Option(help="override: embedding dropout")] = None,
+    resid_pdrop: Annotated[Optional[float], typer.Option(help="override: residual dropout")] = None,
+    attn_pdrop: Annotated[Optional[float], typer.Option(help="override: attention dropout")] = None,
     batch_size: Annotated[Optional[int], typer.Option(help="override: batch size")] = None,
     learning_rate: Annotated[Optional[float], typer.Option(help="override: peak learning rate")] = None,
+    betas: Annotated[Optional[str], typer.Option(help="override: AdamW betas, B1,B2")] = None,
+    weight_decay: Annotated[Optional[float], typer.Option(help="override: AdamW weight decay")] = None,
+    grad_clip: Annotated[Optional[float], typer.Option(help="override: gradient-norm clip")] = None,
     warmup: Annotated[Optional[int], typer.Option(help="override: warmup length")] = None,
     warmup_unit: Annotated[Optional[WarmupUnit], typer.Option(help="override: what warmup counts (optimizer steps or action tokens)")] = None,
     epochs: Annotated[Optional[int], typer.Option(help="override: epochs")] = None,
     max_timesteps: Annotated[Optional[int], typer.Option(help="override: dataset steps used")] = None,
     sampler_mode: Annotated[Optional[SamplerMode], typer.Option(help="override: context windows")] = None,
+    in_memory: Annotated[Optional[bool], typer.Option("--in-memory/--from-shards", help="override: load the frames into memory first, "
+                                                      "or read each window from the shards")] = None,
     device: Annotated[Optional[Device], typer.Option(help="override: device")] = None,
     bf16: Annotated[Optional[Bf16Mode], typer.Option(help="override: bf16 autocast (auto: where the hardware runs it natively)")] = None,
     checkpoint_every: CheckpointEvery = 300.0,
-    eval_episodes: Annotated[int, typer.Option(help="episodes played after each epoch (0: none)")] = 10,
-    eval_envs: Annotated[int, typer.Option(help="environments stepped together in the per-epoch evaluation")] = 4,
+    eval_episodes: Annotated[int, typer.Option(min=0, help="episodes played after each epoch (0: none)")] = 10,
+    eval_envs: Annotated[int, typer.Option(min=1, help="environments stepped together in the per-epoch evaluation")] = 4,
     verify_checksums: Annotated[bool, typer.Option(help="check every shard's SHA-256 against the manifest before training")] = True,
 ) -> None:
     """Train a Decision Transformer on a dataset (--variant: how it tokenises actions)."""
@@ -51,10 +60,14 @@ def train_dt(
     from training.dt_player import resolve_target_rtg
     from training.train import train
 
-    overrides = dict(groups=groups, n_layer=n_layer, n_head=n_head, d_model=d_model, context_len=context_len, batch_size=batch_size,
-                     learning_rate=learning_rate, warmup=warmup, warmup_unit=warmup_unit, epochs=epochs,
-                     max_timesteps=max_timesteps, sampler_mode=sampler_mode, device=device, bf16=bf16)
+    overrides = dict(groups=groups, n_layer=n_layer, n_head=n_head, d_model=d_model, context_len=context_len, max_timestep=max_timestep,
+                     embd_pdrop=embd_pdrop, resid_pdrop=resid_pdrop, attn_pdrop=attn_pdrop, batch_size=batch_size,
+                     learning_rate=learning_rate, weight_decay=weight_decay, grad_clip=grad_clip, warmup=warmup,
+                     warmup_unit=warmup_unit, epochs=epochs, max_timesteps=max_timesteps, sampler_mode=sampler_mode,
+                     in_memory=in_memory, device=device, bf16=bf16)
     try:
+        if betas is not None:
+            overrides["betas"] = _betas(betas)
         config = preset_config(preset, variant=variant, pe=pe, seed=seed, **overrides)
         with TrajectoryDataset.open(data, verify_checksums=verify_checksums) as dataset:
             auto_target, _ = resolve_target_rtg("auto", float(dataset.episode_returns.max()))
@@ -88,3 +101,11 @@ def _epoch_evaluator(episodes: int, envs: int, target: float, seed: int):
         return {"return_mean": result.mean, "return_std": result.std, "vest_rate": result.vest_rate}
 
     return evaluate_epoch
+
+
+def _betas(text: str) -> tuple[float, float]:
+    try:
+        b1, b2 = (float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"--betas must be two numbers, B1,B2 (e.g. 0.9,0.95), got {text!r}") from None
+    return b1, b2

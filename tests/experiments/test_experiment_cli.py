@@ -126,3 +126,13 @@ def test_status_takes_the_runs_length_from_the_regime_s_dataset(regime_data, rec
     assert "unknown length" not in known and "6 run(s) without any measured rate not counted" in known, known
     bad = run_cli("experiment", "status", "--data", data, "--results", tmp_path / "r", check=False)  # the repository's 4 experiments
     assert bad.returncode == 2 and "--data is one regime's dataset: name the experiment too" in bad.stderr
+
+
+def test_a_run_of_zero_runs_at_once_is_refused_before_anything_starts(recipes, tmp_path):
+    """--parallel 0 read as 'not given' and started the experiment on the default; a report of a results folder
+    that is not there was a traceback."""
+    proc = run_cli("experiment", "run", "tiny", "--recipes", recipes, "--data", tmp_path / "none", "--results", tmp_path / "r",
+                   "--runs", tmp_path / "runs", "--parallel", "0", check=False)
+    assert proc.returncode == 2 and "parallel must be >= 1, got 0" in proc.stderr and not (tmp_path / "runs").exists(), proc.stderr
+    proc = run_cli("experiment", "report", "--recipes", recipes, "--results", tmp_path / "nowhere", check=False)
+    assert proc.returncode == 2 and f"{tmp_path / 'nowhere'}: no such results folder" in proc.stderr and "Traceback" not in proc.stderr

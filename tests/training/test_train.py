@@ -55,6 +55,40 @@ def test_bad_training_names_are_refused(expert_data, tmp_path):
     assert proc.returncode == 1 and "manifest" in proc.stderr
 
 
+def test_a_file_that_is_not_a_checkpoint_is_refused_naming_it(tmp_path):
+    """Eval and models import on a model.pt that is another file, an empty one, another torch file, or a run
+    without its data.json: one line naming the file and what it is, rc 2, no traceback (an empty file was
+    Click's bare "Aborted.")."""
+    cases = {"garbage": (b"not a checkpoint", "not a torch file of tensors"), "empty": (b"", "empty, or cut short")}
+    for name, (content, why) in cases.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "model.pt").write_bytes(content)
+    (tmp_path / "tensors").mkdir()
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "tensors" / "model.pt")
+    cases["tensors"] = (None, "it has no 'config' entry")
+    for name, (_, why) in cases.items():
+        for args in (("eval", "--model", tmp_path / name, "--episodes", "1"),
+                     ("models", "import", tmp_path / name, "--name", f"m-{name}", "--home", tmp_path / "home")):
+            proc = run_cli(*args, check=False)
+            expected = f"{tmp_path / name / 'model.pt'}: not a checkpoint written by `corridor train` ({why})"
+            assert proc.returncode == 2 and expected in proc.stderr and "Traceback" not in proc.stderr, (args, proc.stderr)
+
+
+def test_training_flags_are_checked_before_any_data_is_read(tmp_path):
+    """Bad evaluation counts, dropouts and betas fail at once naming the flag (they used to fail after an epoch,
+    or not at all); every hyperparameter has its flag."""
+    bad = {("--eval-envs", "0"): "'--eval-envs'", ("--eval-episodes", "-1"): "'--eval-episodes'",
+           ("--attn-pdrop", "1.5"): "attn_pdrop must be in [0, 1), got 1.5", ("--betas", "0.9"): "--betas must be two numbers",
+           ("--warmup", "-5"): "warmup >= 0", ("--grad-clip", "0"): "grad_clip > 0"}
+    for (flag, value), expected in bad.items():
+        proc = run_cli("train", "--data", tmp_path / "nowhere", "--out", tmp_path / "x", "--preset", "tiny", flag, value, check=False)
+        refusal = " ".join(proc.stderr.replace("│", " ").split())
+        assert proc.returncode == 2 and expected in refusal and "Traceback" not in proc.stderr, (flag, proc.stderr)
+    config = preset_config("tiny", embd_pdrop=0.2, weight_decay=0.0, grad_clip=5.0, betas=(0.8, 0.9), max_timestep=600, in_memory=False)
+    assert (config.model.embd_pdrop, config.weight_decay, config.grad_clip, config.betas, config.model.max_timestep,
+            config.in_memory) == (0.2, 0.0, 5.0, (0.8, 0.9), 600, False)
+
+
 def test_eval_plays_a_trained_model_the_expert_and_random(expert_data, tmp_path, policy_registry):
     out = tmp_path / "run"
     trained = run_cli("train", "--data", expert_data / "heldout", "--out", out, "--preset", "tiny", "--variant", "msat",
