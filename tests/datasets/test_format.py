@@ -343,6 +343,10 @@ def test_a_shard_damaged_in_place_is_a_shard_error_naming_it_and_the_dataset(dat
     proc = run_cli("train", "--data", dataset_copy, "--out", dataset_copy.parent / "run2", "--preset", "tiny",
                    "--no-verify-checksums", check=False)
     assert proc.returncode == 1 and f"{bad.name}: cannot read /steps/obs" in proc.stderr, proc.stderr
+    proc = run_cli("dataset", "export", dataset_copy, "--out", dataset_copy.parent / "minari", "--dataset-id", "corridor/x-v0",
+                   check=False)  # an export, too, is of the data the manifest vouches for
+    assert proc.returncode == 1 and f"{bad.name}: checksum mismatch" in proc.stderr, proc.stderr
+    assert not (dataset_copy.parent / "minari").exists()
     assert "Traceback" not in proc.stderr
 
 
