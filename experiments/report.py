@@ -164,7 +164,8 @@ def _cost(variant: str, pe: str, results: list[dict]) -> dict:
         if seconds_per_step(r)[0]:
             per_kind.setdefault(_machine_kind(r), []).append(r)
     return {"model": name, "pe": column, "variant": variant, "pe_mode": pe, "tokens_per_step": tokens,
-            "seconds_per_step": {k: float(median_seconds_per_step(v)) for k, v in sorted(per_kind.items())}}
+            "seconds_per_step": {k: float(median_seconds_per_step(v)) for k, v in sorted(per_kind.items())},
+            "cpu_time": any(seconds_per_step(r)[1] for r in results)}
 
 
 def _cell(row: dict) -> str:
@@ -221,9 +222,12 @@ def markdown(summary: dict) -> str:
             loss = f"{r['late_loss']:.3f}" if r["late_loss"] is not None else "—"
             lines.append(f"| {r['model']} | {r['pe']} | {r['seed']} | {loss} | {ret} | {vest} |")
     if summary.get("cost"):
-        lines += ["", "**Cost**: tokens per step and measured seconds per optimizer step (median over runs; the training "
-                  "process's CPU seconds per thread where the result records them, else the wall time of the whole training, "
-                  "so an older run that was paused or shared its cores reads slower).", "",
+        timed = ("the training process's CPU seconds per thread where the result records them, else the wall time of the "
+                 "whole training, so an older run that was paused or shared its cores reads slower"
+                 if any(c.get("cpu_time") for c in summary["cost"]) else
+                 "the wall time of the whole training: no result here records its CPU time, so a run that was paused or "
+                 "shared its cores reads slower")
+        lines += ["", f"**Cost**: tokens per step and measured seconds per optimizer step (median over runs; {timed}).", "",
                   "| Model | PE | tokens per step | s/step | machine |", "|---|---|---|---|---|"]
         for c in summary["cost"]:
             for kind, sec in (c["seconds_per_step"].items() or [("—", None)]):
