@@ -57,7 +57,7 @@ RUN_MEMORY_BYTES = 4 * 1024**3  # a cpu-preset run on a 100k-step regime: ~2.8 G
 def default_parallel() -> int:
     """Runs at once on this machine: one per core, each with one torch thread, as memory allows. On
     2 Sapphire Rapids cores two 1-thread runs made 6 % (Baseline) to 19 % (M-SAT) more steps per
-    second in all than one 2-thread run (README, "Measured on this machine")."""
+    second in all than one 2-thread run (README, "Experiments and results")."""
     import psutil
 
     cores = len(os.sched_getaffinity(0))

@@ -1,4 +1,4 @@
-"""Server jobs: rollouts, trainings and evaluations, each run in its own Ray actor.
+"""Server jobs: rollouts, trainings, evaluations and attention analyses, each run in its own Ray actor.
 
 The job functions (``rollout_job``, ``training_job``, ``evaluation_job``) are plain functions of
 their parameters, a ``report(progress)`` callback and a ``stop()`` test; ``JobActor`` runs one

@@ -1,7 +1,9 @@
 """Server settings: pydantic-settings, environment prefix ``CORRIDOR_`` (see the README's table).
 
 One ``Settings`` object is built at start-up (``corridor serve`` passes its flags in as
-overrides) and handed to ``create_app``; nothing else reads the environment.
+overrides) and handed to ``create_app``; nothing else of the server reads the environment, but
+``workers.policy_registry``, which reads ``CORRIDOR_POLICY_REGISTRY`` too (rollout workers run
+without the server's settings).
 """
 
 from __future__ import annotations
@@ -63,9 +65,10 @@ class Settings(BaseSettings):
     min_schedule_interval_s: float = Field(1.0, gt=0)
     torch_threads: int | None = Field(1, ge=1, le=256)
     """intra-op threads of each inference forward pass (None: torch's, one per core). 1 because, measured
-    with benchmarks/bench_serving.py on 2 cores: one client steps as fast with 1 as with 2, 8 concurrent
-    clients get 1.4x the steps/s (two 1-thread batches run side by side), and beside a process burning a
-    core p99 stays ~13 ms against ~20 ms (2 threads wait on the preempted one)"""
+    with benchmarks/bench_serving.py on 2 cores when micro-batching came (e7617b5): one client steps as
+    fast with 1 as with 2, 8 concurrent clients get 1.4x the steps/s (two 1-thread batches run side by
+    side), and beside a process burning a core p99 stays ~13 ms against ~20 ms (2 threads wait on the
+    preempted one); later runs in the README's "Measured on this machine" agree (p99 9.0 against 19.7 ms)"""
     batch_wait_ms: float = Field(2.0, ge=0, le=1000)
     """how long a session step (or /v1/act) may wait for concurrent ones of its model to share its forward pass"""
     job_poll_s: float = Field(0.5, gt=0)

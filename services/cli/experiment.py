@@ -1,5 +1,6 @@
-"""``corridor experiment data | run | report``: the Table 6.3 study of experiments/regimes.toml
-(a regime's dataset, every run of an experiment, the report from the result files alone)."""
+"""``corridor experiment data | run | status | report``: the Table 6.3 study of experiments/regimes.toml
+(a regime's dataset, every run of an experiment, how far the study has come, the report from the
+result files alone)."""
 
 from __future__ import annotations
 
