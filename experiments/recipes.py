@@ -47,8 +47,14 @@ class ExperimentPlan:
 
 
 def _load(path: Path = RECIPES) -> dict:
-    with open(path, "rb") as fh:
-        return tomllib.load(fh)
+    """The recipe file; ValueError naming it when it is missing or not TOML."""
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such recipe file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not a valid recipe file ({exc})") from None
 
 
 def regimes(path: Path = RECIPES) -> dict[str, Regime]:

@@ -65,6 +65,9 @@ class AppoTrainConfig:
     def __post_init__(self) -> None:
         if self.frames <= 0:
             raise ValueError(f"frames must be positive, got {self.frames}")
+        for name in ("workers", "envs_per_worker", "batch_size", "rollout", "save_every_sec"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.envs_per_worker % 2:
             raise ValueError(f"envs_per_worker must be even (Sample Factory splits envs in 2), got {self.envs_per_worker}")
         if self.device not in ("auto", "cpu", "gpu"):

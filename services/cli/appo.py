@@ -87,7 +87,12 @@ def policies(registry: Registry = None) -> None:
     # lazy
     from workers.policy_registry import PolicyRegistry
 
-    for card in PolicyRegistry(registry).cards():
+    reg = PolicyRegistry(registry)
+    if not reg.root.is_dir():
+        fail(f"{reg.root}: no such policy registry (a folder of exported policies, each with its card.json)", 2)
+    if not reg.names():
+        typer.echo(f"no exported policies in {reg.root}", err=True)
+    for card in reg.cards():
         ev = card["evaluation"]
         typer.echo(f"{card['name']:24s} {card['frames_trained']:>12,} frames   return {ev['return_mean']:6.2f} ± {ev['return_std']:5.2f} "
                    f"({ev['episodes']} episodes)")

@@ -30,7 +30,11 @@ def _decision_transformer(model: str, home: Optional[Path], registry: Optional[P
             from services.catalog import Catalog
             from services.settings import Settings
 
-            source, facts = Catalog(home if home is not None else Settings().home, registry).source(model, target_rtg=target_rtg)
+            root = home if home is not None else Settings().home
+            if not Path(root).is_dir():  # a catalog would create it: a look inside writes nothing
+                fail(f"unknown model {model!r}: not a training run directory, and there are no models in {root} "
+                     "(no such folder; set --home or CORRIDOR_HOME)", 2)
+            source, facts = Catalog(root, registry).source(model, target_rtg=target_rtg)
             name = model
     except (KeyError, ValueError, FileNotFoundError) as exc:
         fail(message(exc) + " (a model is a training run directory, its model.pt, or a model name in CORRIDOR_HOME)", 2)

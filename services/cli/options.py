@@ -3,7 +3,7 @@ the choices each option offers, and how a command fails.
 
 The choices come from the package that owns them (codecs from ``datasets.schema``, sampler modes
 from ``datasets.sampler``, variants, PE modes, presets, bf16 modes, warmup units and devices from
-``training.config``), so a new tokeniser or codec shows up here without an edit. Importing those
+``training.config``, the expert's inference modes from ``workers.policy_knobs``), so a new tokeniser or codec shows up here without an edit. Importing those
 constants costs numpy and h5py (~0.1 s), not torch.
 """
 
@@ -17,6 +17,7 @@ import typer
 from datasets.sampler import SAMPLER_MODES
 from datasets.schema import CODECS
 from training.config import BF16_MODES, DEVICES, PE_MODES, PRESETS, VARIANTS, WARMUP_UNITS
+from workers.policy_knobs import INFERENCE_MODES
 
 Codec = Literal[CODECS]  # type: ignore[valid-type]
 Variant = Literal[VARIANTS]  # type: ignore[valid-type]
@@ -26,6 +27,7 @@ Bf16Mode = Literal[BF16_MODES]  # type: ignore[valid-type]
 WarmupUnit = Literal[WARMUP_UNITS]  # type: ignore[valid-type]
 SamplerMode = Literal[SAMPLER_MODES]  # type: ignore[valid-type]
 Device = Literal[DEVICES]  # type: ignore[valid-type]
+InferenceMode = Literal[INFERENCE_MODES]  # type: ignore[valid-type]
 
 # paths
 Registry = Annotated[Optional[Path], typer.Option(help="policy registry directory (default: CORRIDOR_POLICY_REGISTRY or the committed models/policies)")]

@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from datasets.schema import DEFAULT_CODEC
-from services.cli.options import Codec, Greedy, NewDataset, RayAddress, Registry, fail, floats
+from services.cli.options import Codec, Greedy, InferenceMode, NewDataset, RayAddress, Registry, fail, floats
 from services.errors import message
 
 app = typer.Typer()
@@ -29,7 +29,7 @@ def rollout(
     episode_epsilons: Annotated[Optional[str], typer.Option(help="per-episode epsilon drawn from these, e.g. 0,0.25,0.5,1")] = None,
     codec: Annotated[Codec, typer.Option(help="observation compression")] = DEFAULT_CODEC,
     shard_steps: Annotated[int, typer.Option(help="steps per shard file")] = 20_000,
-    inference: Annotated[str, typer.Option(help="the expert's numerics: exact (fp32; a recipe replays byte for byte) or fast "
+    inference: Annotated[InferenceMode, typer.Option(help="the expert's numerics: exact (fp32; a recipe replays byte for byte) or fast "
                                                 "(bf16 where the CPU runs it natively: other actions, recorded in the manifest)")] = "exact",
     address: RayAddress = None,
     registry: Registry = None,
