@@ -10,8 +10,8 @@ a tokeniser registered in ``training.config.TOKENIZERS`` is a variant here too."
 import dataclasses
 from typing import Annotated, Any, Callable, Literal, Optional, Sequence, Union
 
-from pydantic import (BaseModel, BeforeValidator, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_serializer,
-                      model_validator)
+from pydantic import (BaseModel, BeforeValidator, ConfigDict, Field, PrivateAttr, ValidationError, WrapValidator, field_validator,
+                      model_serializer, model_validator)
 from pydantic import Strict as StrictMode
 from pydantic_core import InitErrorDetails, PydanticCustomError, core_schema
 
@@ -90,7 +90,20 @@ WarmupUnit = Annotated[str, OneOf(lambda: WARMUP_UNITS)]
 SamplerMode = Annotated[str, OneOf(lambda: SAMPLER_MODES)]
 Bf16Mode = Annotated[str, OneOf(lambda: BF16_MODES)]
 Finite = Real(ge=-1e4, le=1e4)
-Target = Union[Finite, Literal["auto"]]
+
+
+def _in_one_error(message: str) -> WrapValidator:
+    """One error at the field itself for a union that failed every member (pydantic lists one per
+    member, at a location that names its internal tag: ``target_rtg.constrained-float``)."""
+    def validate(value, handler):
+        try:
+            return handler(value)
+        except ValidationError:
+            raise PydanticCustomError("value_error", message) from None
+    return WrapValidator(validate)
+
+
+Target = Annotated[Union[Finite, Literal["auto"]], _in_one_error("a number in [-10000, 10000], or 'auto'")]
 Seed = Integer(ge=0, le=2**31 - 1)
 Base64 = Annotated[str, Field(json_schema_extra={"format": "byte"})]  # decoded (422 if it is not base64) by the routes
 SubActions = Annotated[list[Integer()], Field(json_schema_extra={  # ranges checked by ActRequest, which names the action
