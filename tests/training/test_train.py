@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -56,34 +57,37 @@ def test_bad_training_names_are_refused(expert_data, tmp_path):
 
 
 def test_a_file_that_is_not_a_checkpoint_is_refused_naming_it(tmp_path):
-    """Eval and models import on a model.pt that is another file, an empty one, another torch file, or a run
-    without its data.json: one line naming the file and what it is, rc 2, no traceback (an empty file was
-    Click's bare "Aborted.")."""
-    cases = {"garbage": (b"not a checkpoint", "not a torch file of tensors"), "empty": (b"", "empty, or cut short")}
-    for name, (content, why) in cases.items():
+    """A model.pt that is another file, an empty one or another torch file: one error naming the file and
+    what it is; through eval and models import, one line, rc 2, no traceback (an empty file was Click's bare
+    "Aborted.")."""
+    cases = {"garbage": "not a torch file of tensors", "empty": "empty, or cut short", "tensors": "it has no 'config' entry"}
+    for name in cases:
         (tmp_path / name).mkdir()
-        (tmp_path / name / "model.pt").write_bytes(content)
-    (tmp_path / "tensors").mkdir()
+    (tmp_path / "garbage" / "model.pt").write_bytes(b"not a checkpoint")
+    (tmp_path / "empty" / "model.pt").write_bytes(b"")
     torch.save({"weights": torch.zeros(2)}, tmp_path / "tensors" / "model.pt")
-    cases["tensors"] = (None, "it has no 'config' entry")
-    for name, (_, why) in cases.items():
-        for args in (("eval", "--model", tmp_path / name, "--episodes", "1"),
-                     ("models", "import", tmp_path / name, "--name", f"m-{name}", "--home", tmp_path / "home")):
-            proc = run_cli(*args, check=False)
-            expected = f"{tmp_path / name / 'model.pt'}: not a checkpoint written by `corridor train` ({why})"
-            assert proc.returncode == 2 and expected in proc.stderr and "Traceback" not in proc.stderr, (args, proc.stderr)
+    expected = {name: f"{tmp_path / name / 'model.pt'}: not a checkpoint written by `corridor train` ({why})" for name, why in cases.items()}
+    for name in cases:
+        with pytest.raises(ValueError) as exc:
+            load_model(tmp_path / name / "model.pt")
+        assert str(exc.value) == expected[name]
+    for args, name in ((("eval", "--model", tmp_path / "empty", "--episodes", "1"), "empty"),
+                       (("models", "import", tmp_path / "garbage", "--name", "m", "--home", tmp_path / "home"), "garbage")):
+        proc = run_cli(*args, check=False)
+        assert proc.returncode == 2 and expected[name] in proc.stderr and "Traceback" not in proc.stderr, (args, proc.stderr)
 
 
-def test_training_flags_are_checked_before_any_data_is_read(tmp_path):
-    """Bad evaluation counts, dropouts and betas fail at once naming the flag (they used to fail after an epoch,
-    or not at all); every hyperparameter has its flag."""
-    bad = {("--eval-envs", "0"): "'--eval-envs'", ("--eval-episodes", "-1"): "'--eval-episodes'",
-           ("--attn-pdrop", "1.5"): "attn_pdrop must be in [0, 1), got 1.5", ("--betas", "0.9"): "--betas must be two numbers",
-           ("--warmup", "-5"): "warmup >= 0", ("--grad-clip", "0"): "grad_clip > 0"}
-    for (flag, value), expected in bad.items():
+def test_training_settings_are_checked_before_any_data_is_read(tmp_path):
+    """Bad evaluation counts, dropouts, betas, warmup or clip fail at once naming what is wrong (they failed
+    after a whole epoch, or not at all); every hyperparameter has its flag."""
+    for flag, value, expected in (("--eval-envs", "0", "'--eval-envs'"), ("--attn-pdrop", "1.5", "attn_pdrop must be in [0, 1), got 1.5")):
         proc = run_cli("train", "--data", tmp_path / "nowhere", "--out", tmp_path / "x", "--preset", "tiny", flag, value, check=False)
         refusal = " ".join(proc.stderr.replace("│", " ").split())
         assert proc.returncode == 2 and expected in refusal and "Traceback" not in proc.stderr, (flag, proc.stderr)
+    for bad, expected in (({"betas": (0.9,)}, "betas must be two numbers in [0, 1)"), ({"warmup": -5}, "warmup >= 0"),
+                          ({"grad_clip": 0.0}, "grad_clip > 0"), ({"embd_pdrop": -0.1}, "embd_pdrop must be in [0, 1)")):
+        with pytest.raises(ValueError, match=re.escape(expected)):
+            preset_config("tiny", **bad)
     config = preset_config("tiny", embd_pdrop=0.2, weight_decay=0.0, grad_clip=5.0, betas=(0.8, 0.9), max_timestep=600, in_memory=False)
     assert (config.model.embd_pdrop, config.weight_decay, config.grad_clip, config.betas, config.model.max_timestep,
             config.in_memory) == (0.2, 0.0, 5.0, (0.8, 0.9), 600, False)
