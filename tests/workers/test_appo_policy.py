@@ -211,4 +211,5 @@ def test_a_fast_rollout_records_its_inference_and_an_exact_one_records_none(tmp_
     assert recorded["mode"] == "fast" and recorded["precision"] == ("bf16" if resolve_inference("fast").bf16 else "fp32")
     bad = run_cli("rollout", "--policy", "tiny-expert", "--steps", 10, "--inference", "turbo", "--out", tmp_path / "bad",
                   "--registry", policy_registry, check=False)
-    assert bad.returncode == 2 and "unknown inference 'turbo'; choose one of exact, fast" in bad.stderr + bad.stdout
+    refusal = " ".join(bad.stderr.replace("│", " ").split())  # typer's error box, unwrapped
+    assert bad.returncode == 2 and "'--inference'" in refusal and "'turbo' is not one of 'exact', 'fast'" in refusal, bad.stderr
