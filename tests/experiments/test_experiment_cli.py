@@ -136,3 +136,18 @@ def test_a_run_of_zero_runs_at_once_is_refused_before_anything_starts(recipes, t
     assert proc.returncode == 2 and "parallel must be >= 1, got 0" in proc.stderr and not (tmp_path / "runs").exists(), proc.stderr
     proc = run_cli("experiment", "report", "--recipes", recipes, "--results", tmp_path / "nowhere", check=False)
     assert proc.returncode == 2 and f"{tmp_path / 'nowhere'}: no such results folder" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_more_gpus_per_run_than_the_cluster_has_is_refused_naming_the_count(tmp_path):
+    """Ray would hold every run for GPUs that never come: the experiment waited forever on this CPU machine."""
+    from experiments.recipes import ExperimentPlan
+    from experiments.runner import RunnerConfig, _run_on_ray
+
+    plan = ExperimentPlan(name="demo", regime="expert", combos=(("baseline", "standard"),), seeds=1)
+    config = RunnerConfig(plan=plan, data=tmp_path, runs_dir=tmp_path / "runs", results_dir=tmp_path, parallel=2, gpus_per_run=1)
+    (tmp_path / "runs").mkdir()
+    with pytest.raises(ValueError, match=r"gpus-per-run 1, but the Ray cluster has 0 GPU\(s\) here; pass --gpus-per-run 0"):
+        _run_on_ray(config, [], land=None, outcome={}, on_event=lambda msg: None)
+    import ray
+
+    assert not ray.is_initialized()  # the embedded Ray it started is shut down
