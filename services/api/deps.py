@@ -124,7 +124,7 @@ def stream_caller(settings: Settings, headers) -> str:
 
 Read = [Depends(read_scope)]
 Caller = Annotated[str, Depends(calling_token)]  # checks the read scope itself: a route taking it needs no Read
-WriteCaller = Annotated[str, Depends(writing_token)]  # checks the write scope itself: a route taking it needs no Write
+WriteCaller = Annotated[str, Depends(writing_token)]  # checks the write scope itself (403 for a read token)
 JobId = Annotated[str, Path(pattern=r"^[0-9a-f]{16}$", description="a job id")]
 
 
@@ -133,10 +133,11 @@ ERROR_STATUSES = {
     401: "missing or unknown bearer token",
     403: "the token's scope is 'read' and the route needs 'write', or the job or schedule is another token's",
     404: "no such resource",
-    409: "the name is taken, a stored file of it (a model card, a dataset) cannot be read, or the job is not in a state for this (a cancel of a finished job, a continue of a running one)",
+    409: ("the name is taken, a stored file of it (a model card, a dataset) cannot be read, or the job is not in a state "
+          "for this (a cancel of a finished job, a continue of a running one)"),
     410: "the session is closed or expired",
     413: "request body larger than settings: max_body_bytes",
-    415: "the body's content-type is not one the route takes: application/json (a step also takes application/octet-stream)",
+    415: "the body's content-type is not one the route takes: application/json (a step also application/octet-stream)",
     422: "the request is not valid: `detail` lists each field and what is wrong",
     429: "the job queue or the session limit is full; try again later",
 }
