@@ -7,7 +7,6 @@ import contextlib
 import html
 import logging
 import signal
-import sys
 import time
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import compile_path
 
 from services.api import routes
-from services.api.deps import credentials_of, error_detail, scope_of, submit_admitted
+from services.api.deps import credentials_of, error_detail, scope_of, submit_admitted, unparsable_because
 from services.api.routes.evaluations import evaluation_params
 from services.api.schemas import EvaluationRequest
 from services.catalog import Catalog
@@ -120,19 +119,6 @@ class _BodyTooLarge(HTTPException):
 _UNPARSABLE_BODY = "There was an error parsing the body"  # FastAPI's 400 for a JSON body it cannot decode (not UTF-8)
 
 
-def _unparsable_because(cause: BaseException | None) -> str:
-    """Why Python's JSON parser gave up on a body that is not a JSON syntax error (FastAPI chains the
-    parser's error to its 400)."""
-    if isinstance(cause, UnicodeDecodeError):
-        return "the body is not valid JSON (not UTF-8 text)"
-    if isinstance(cause, RecursionError):
-        return "the body is nested too deeply to parse (arrays or objects inside one another)"
-    if isinstance(cause, ValueError) and "integer string conversion" in str(cause):
-        digits = sys.get_int_max_str_digits()
-        return f"the body holds an integer with more than {digits} digits (JSON numbers here are at most {digits} digits)"
-    return f"the body could not be parsed as JSON ({type(cause).__name__ if cause else 'unknown error'})"
-
-
 async def _http_error(request: Request, exc: StarletteHTTPException):
     """FastAPI's own handler, with two corrections. A 405's ``Allow`` lists every method of the path
     (Starlette names only those of the first route that matched: the GET of a path that also takes
@@ -146,7 +132,7 @@ async def _http_error(request: Request, exc: StarletteHTTPException):
             methods |= {"HEAD"} if "GET" in methods else set()
             exc = StarletteHTTPException(405, exc.detail, headers={**(exc.headers or {}), "Allow": ", ".join(sorted(methods))})
     if exc.status_code == 400 and exc.detail == _UNPARSABLE_BODY:
-        return JSONResponse({"detail": [{"loc": ["body"], "msg": _unparsable_because(exc.__cause__),
+        return JSONResponse({"detail": [{"loc": ["body"], "msg": unparsable_because(exc.__cause__),
                                          "type": "json_invalid"}]}, status_code=422)
     if exc.status_code == 404 and "text/html" in request.headers.get("accept", "") and not request.url.path.startswith("/v1/"):
         return _not_found_page(request.url.path)

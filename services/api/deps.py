@@ -1,12 +1,13 @@
 """What the routers share: the services on ``app.state`` as ``Annotated`` dependencies, the bearer-token
 scopes (``Read``; ``Caller`` and ``WriteCaller``, which also name the calling token: the owner of a
 session, a job or a schedule), the ``JobId`` path type, the documented error responses (``errors``)
-and the two ways a route words a domain error (``named_in``, ``reading``), the job queue's admission
-and name reservation, and the list/get/cancel routes every kind of job has."""
+and the ways a route words an error (``named_in``, ``reading``, ``unparsable_because``), the job
+queue's admission and name reservation, and the list/get/cancel routes every kind of job has."""
 
 import contextlib
 import hashlib
 import secrets
+import sys
 import threading
 from typing import Annotated, Callable, Literal, Optional
 
@@ -151,6 +152,19 @@ def error_detail(exc: ServiceError):
     if exc.field is not None or exc.status == 422:
         detail = [{"loc": ["body"] + ([exc.field] if exc.field else []), "msg": detail, "type": "value_error"}]
     return detail
+
+
+def unparsable_because(cause: BaseException | None) -> str:
+    """Why Python's JSON parser gave up on a body that is not a JSON syntax error (FastAPI chains the
+    parser's error to its 400)."""
+    if isinstance(cause, UnicodeDecodeError):
+        return "the body is not valid JSON (not UTF-8 text)"
+    if isinstance(cause, RecursionError):
+        return "the body is nested too deeply to parse (arrays or objects inside one another)"
+    if isinstance(cause, ValueError) and "integer string conversion" in str(cause):
+        digits = sys.get_int_max_str_digits()
+        return f"the body holds an integer with more than {digits} digits (JSON numbers here are at most {digits} digits)"
+    return f"the body could not be parsed as JSON ({type(cause).__name__ if cause else 'unknown error'})"
 
 
 def errors(*statuses: int) -> dict[int | str, dict]:

@@ -299,6 +299,12 @@ def test_other_error_bodies_conform_and_405_lists_every_method(server, api, open
             _conforms(openapi, r.json())
     r = api.post("/v1/sessions", content=b'{"model": "\xff"}', headers={"content-type": "application/json"})  # not UTF-8
     assert r.status_code == 422 and r.json()["detail"][0]["type"] == "json_invalid", r.text
+    not_utf8 = r.json()["detail"][0]["msg"]
+    sid = api.post("/v1/sessions", json={"model": "random"}).json()["id"]  # a step's JSON body is read by its route: the same words
+    r = api.post(f"/v1/sessions/{sid}/step", content=b'{"frame": "\xff"}', headers={"content-type": "application/json"})
+    assert (r.status_code, r.json()["detail"]) == (422, [{"loc": ["body"], "msg": not_utf8, "type": "json_invalid"}]), r.text
+    assert not_utf8 == "the body is not valid JSON (not UTF-8 text)"
+    api.delete(f"/v1/sessions/{sid}")
     for path, methods in (("/v1/rollouts", {"GET", "POST"}), ("/v1/schedules/0123456789abcdef", {"GET", "DELETE"})):
         r = api.request("PATCH", path)
         assert r.status_code == 405 and methods <= {m.strip() for m in r.headers["allow"].split(",")}, (path, r.headers)

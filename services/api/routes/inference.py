@@ -12,7 +12,8 @@ from fastapi import APIRouter, HTTPException, Query, Request, WebSocket, WebSock
 from pydantic import ValidationError
 
 from datasets.schema import ACTION_NVEC, OBS_SHAPE
-from services.api.deps import Caller, CatalogDep, JobId, SessionsDep, SettingsDep, error_detail, errors, named_in, stream_caller
+from services.api.deps import (Caller, CatalogDep, JobId, SessionsDep, SettingsDep, error_detail, errors, named_in, stream_caller,
+                               unparsable_because)
 from services.api.schemas import ActRequest, SessionRequest, StepRequest
 from services.errors import Gone, Invalid, NotFound, ServiceError
 from services.policy_factory import DT
@@ -56,6 +57,10 @@ async def session_step(session_id: JobId, request: Request, sessions: SessionsDe
         if reward is not None:  # it would be ignored: a JSON step carries its reward in the body
             raise HTTPException(422, [{"loc": ["query", "reward"], "msg": "a base64 JSON step gives its reward in the body "
                                        "({'frame': ..., 'reward': ...}); the query's reward is for raw frames", "type": "value_error"}])
+        try:
+            body.decode("utf-8")
+        except UnicodeDecodeError as exc:  # worded as every other route's body that is not UTF-8
+            raise HTTPException(422, [{"loc": ["body"], "msg": unparsable_because(exc), "type": "json_invalid"}]) from None
         try:
             step = StepRequest.model_validate_json(body)
         except ValidationError as exc:  # the same detail as every other 422: a list of where and what
