@@ -146,8 +146,10 @@ def experiment_status(
             status = status_of(plan, results / plan.name, (runs or Path("runs") / "experiments") / plan.name, preset=preset,
                                parallel=parallel, dataset_steps=steps)
             typer.echo(format_status(status) + "\n")
-    except (ValueError, KeyError, OSError, DatasetError) as exc:
+    except (ValueError, KeyError, OSError) as exc:
         fail(message(exc), 2)
+    except DatasetError as exc:  # as every command words a dataset it cannot read: exit code 1
+        fail(str(exc))
 
 
 @app.command("report")
