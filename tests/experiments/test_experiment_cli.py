@@ -126,6 +126,8 @@ def test_status_takes_the_runs_length_from_the_regime_s_dataset(regime_data, rec
     assert "unknown length" not in known and "6 run(s) without any measured rate not counted" in known, known
     bad = run_cli("experiment", "status", "--data", data, "--results", tmp_path / "r", check=False)  # the repository's 4 experiments
     assert bad.returncode == 2 and "--data is one regime's dataset: name the experiment too" in bad.stderr
+    missing = run_cli(*args, "--data", tmp_path / "none", check=False)  # a dataset error, as every command's: 1
+    assert missing.returncode == 1 and f"{tmp_path / 'none' / 'manifest.json'}: no manifest" in missing.stderr, missing.stderr
 
 
 def test_a_run_of_zero_runs_at_once_is_refused_before_anything_starts(recipes, tmp_path):
