@@ -207,6 +207,9 @@ def test_writer_refuses_unfinished_episode_and_existing_dataset(tmp_path):
     write_synthetic(tmp_path / "d", [[5]])
     with pytest.raises(DatasetError, match="a dataset already exists"):
         DatasetWriter.create(tmp_path / "d", env={}, policy={}, seeds={})
+    (tmp_path / "a-file").write_text("")
+    with pytest.raises(DatasetError, match=f"{tmp_path / 'a-file'}: cannot create the dataset directory \\(File exists\\)"):
+        DatasetWriter.create(tmp_path / "a-file", env={}, policy={}, seeds={})
     from datasets import EpisodeBuffer, ShardWriter
 
     ep = EpisodeBuffer(seed=0, policy_id="p")

@@ -134,3 +134,13 @@ def test_combos_pick_and_order_the_runs_and_an_unknown_one_names_the_valid_ones(
         RunnerConfig(plan=PLAN, data=tmp_path, runs_dir=tmp_path, results_dir=tmp_path, combos=parse_combos("mat/none"))
     with pytest.raises(ValueError, match="VARIANT/PE pairs"):
         parse_combos("msat")
+
+
+def test_a_recipe_file_that_is_missing_or_not_toml_is_named(tmp_path):
+    from experiments.recipes import experiments
+
+    with pytest.raises(ValueError, match=f"{tmp_path / 'none.toml'}: no such recipe file"):
+        experiments(tmp_path / "none.toml")
+    (tmp_path / "bad.toml").write_text("x = [\n")
+    with pytest.raises(ValueError, match=f"{tmp_path / 'bad.toml'}: not a valid recipe file"):
+        experiments(tmp_path / "bad.toml")

@@ -88,3 +88,9 @@ def test_every_flag_the_readme_documents_is_accepted_by_its_command():
         written = set(re.findall(r"--[a-z0-9][a-z0-9-]*", line))
         unknown = sorted(written - flags(command))
         assert not unknown, f"README documents {unknown} for `corridor {' '.join(path)}`, which has no such flag ({line!r})"
+
+
+def test_policies_names_a_registry_that_is_not_there(tmp_path):
+    proc = run_cli("policies", "--registry", tmp_path / "nope", check=False)
+    assert proc.returncode == 2 and f"{tmp_path / 'nope'}: no such policy registry" in proc.stderr, proc.stderr
+

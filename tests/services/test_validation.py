@@ -206,6 +206,10 @@ def test_a_json_step_takes_its_reward_in_the_body_not_the_query(api):
 
 def test_a_model_validators_message_reads_as_every_other(api):
     assert refused(api.post("/v1/schedules", json={"cron": "0 3 * * *"})) == ["give exactly one of model and latest_variant"]
+    for bad in ("AUTO", "5", None, 1e9):  # one error at the field, not one per member of the union at pydantic's tags
+        r = api.post("/v1/sessions", json={"model": "random", "target_rtg": bad})
+        assert r.status_code == 422 and r.json()["detail"] == [{"loc": ["body", "target_rtg"], "msg": "a number in [-10000, 10000], "
+                                                                "or 'auto'", "type": "value_error"}], (bad, r.text)
 
 
 def test_a_rollout_beyond_the_settings_is_refused_and_documented(api, openapi):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import struct
 
 import numpy as np
@@ -105,3 +106,14 @@ def test_eval_records_the_first_episodes_as_videos_of_what_was_seen(tiny_runs, t
     proc = run_cli("eval", "--model", "random", "--episodes", "2", "--record", "3", "--record-to", tmp_path / "x", check=False)
     assert proc.returncode == 2 and "--record must be between 0 and the 2 episodes" in proc.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_compare_names_a_summary_that_is_damaged(tmp_path):
+    from training.attention_figures import SUMMARY, compare
+
+    for name, text, why in (("cut", "{", "not valid JSON"), ("empty", "{}", "lacks model, variant, pe, types, value_contributions, rollout")):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / SUMMARY).write_text(text)
+        with pytest.raises(ValueError, match=re.escape(f"{tmp_path / name / SUMMARY}: {why}")):
+            compare([tmp_path / name], tmp_path / "out")
+    assert not (tmp_path / "out").exists()

@@ -211,3 +211,15 @@ def test_a_checkpoint_gives_one_model_object_while_it_is_in_use(tmp_path):
     assert forgotten() is None  # held by nothing: not kept alive by the cache
     again, cfg = load_model_cached(paths[1])
     assert cfg.model == config.model and again is load_model_cached(paths[1])[0]
+
+
+def test_a_cuda_device_is_refused_where_torch_cannot_run_cuda():
+    from training.train import resolve_device
+
+    if torch.cuda.is_available():  # a CUDA machine: the device is taken as asked
+        assert resolve_device("cuda").type == "cuda"
+    else:
+        with pytest.raises(ValueError, match="device 'cuda', but this torch cannot run CUDA .*; use device 'cpu' or 'auto'"):
+            resolve_device("cuda")
+    assert resolve_device("cpu").type == "cpu"
+

@@ -94,3 +94,11 @@ def test_stop_saves_a_checkpoint_and_leaves_no_process(tmp_path):
 def test_bad_training_arguments(tmp_path, args, message):
     proc = run_cli("appo", "train", "--out", tmp_path / "x", *args, check=False)
     assert proc.returncode == 2 and message in proc.stderr
+
+
+@pytest.mark.parametrize("field", ["workers", "envs_per_worker", "batch_size", "rollout", "save_every_sec"])
+def test_a_count_below_one_is_refused_naming_it(field, tmp_path):
+    from workers.appo import AppoTrainConfig
+
+    with pytest.raises(ValueError, match=f"{field} must be >= 1, got 0"):
+        AppoTrainConfig(frames=1000, out=tmp_path, **{field: 0})
