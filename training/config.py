@@ -11,6 +11,7 @@ step): ``warmup_unit`` switches to the original's token counting.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 from datasets.sampler import SAMPLER_MODES
@@ -41,6 +42,23 @@ VARIANTS = tuple(TOKENIZERS)
 
 SUB_ACTIONS = ("turn", "move", "strafe", "attack")  # the dimensions of the Tuple(3, 3, 3, 2) action, in order
 AUTO_GROUPS = "auto"  # groups read from the training data's action structure (training.action_structure)
+AUTO_TARGET = "auto"  # a target return-to-go that means "the best episode return of the training data"
+
+
+def given_target_rtg(target_rtg: float | str | None) -> float | None:
+    """A target return-to-go as given: None for ``"auto"`` (or None), else the finite number it is;
+    ValueError naming the forms it may take. Light (no torch), so the CLI checks a flag with it too."""
+    if target_rtg is None or target_rtg == AUTO_TARGET:
+        return None
+    if isinstance(target_rtg, bool):
+        raise ValueError(f"target return-to-go must be a number or {AUTO_TARGET!r}, got {target_rtg!r}")
+    try:
+        value = float(target_rtg)
+    except (TypeError, ValueError):
+        raise ValueError(f"target return-to-go must be a number or {AUTO_TARGET!r}, got {target_rtg!r}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"target return-to-go must be finite, got {target_rtg!r}")
+    return value
 PE_MODES = ("standard", "none", "action-fourier")
 
 

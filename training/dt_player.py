@@ -37,33 +37,27 @@ from typing import Callable, Sequence
 
 import numpy as np
 import torch
-from torch.nn import functional as F
 
 from datasets.schema import ACTION_NVEC
 from hardware.packed import Bf16Linear, packed_weights
+from training.config import AUTO_TARGET, given_target_rtg
 from training.models import DecisionTransformer
 from training.models.heads import ActionHeads
 
 
-AUTO = "auto"  # a target return-to-go that means "the best episode return of the training data"
+AUTO = AUTO_TARGET
 
 
 def resolve_target_rtg(target_rtg: float | str | None, data_return_max: float) -> tuple[float, str]:
     """The initial return-to-go to play with, and where it comes from.
 
     ``"auto"`` (or None) is the training data's best episode return, the thesis' choice; a number
-    is taken as given. The one place this is decided: the CLI, the jobs, the sessions, the
-    experiment and ``/v1/act`` all call it."""
-    if target_rtg is None or target_rtg == AUTO:
+    is taken as given (``training.config.given_target_rtg``, which the CLI checks its flag with). The
+    one place this is decided: the CLI, the jobs, the sessions, the experiment and ``/v1/act`` all
+    call it."""
+    value = given_target_rtg(target_rtg)
+    if value is None:
         return float(data_return_max), "max episode return of the training data"
-    if isinstance(target_rtg, bool):
-        raise ValueError(f"target return-to-go must be a number or {AUTO!r}, got {target_rtg!r}")
-    try:
-        value = float(target_rtg)
-    except (TypeError, ValueError):
-        raise ValueError(f"target return-to-go must be a number or {AUTO!r}, got {target_rtg!r}") from None
-    if not np.isfinite(value):
-        raise ValueError(f"target return-to-go must be finite, got {target_rtg!r}")
     return value, "given"
 
 

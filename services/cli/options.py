@@ -16,7 +16,7 @@ import typer
 
 from datasets.sampler import SAMPLER_MODES
 from datasets.schema import CODECS
-from training.config import BF16_MODES, DEVICES, PE_MODES, PRESETS, VARIANTS, WARMUP_UNITS
+from training.config import BF16_MODES, DEVICES, PE_MODES, PRESETS, VARIANTS, WARMUP_UNITS, given_target_rtg
 from workers.policy_knobs import INFERENCE_MODES
 
 Codec = Literal[CODECS]  # type: ignore[valid-type]
@@ -49,10 +49,9 @@ EvalEnvs = Annotated[int, typer.Option(min=1, help="environments stepped togethe
 
 def _target_rtg(value: str) -> str:
     try:
-        if value != "auto":
-            float(value)
-    except ValueError:
-        raise typer.BadParameter(f"a number or 'auto', got {value!r}") from None
+        given_target_rtg(value)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
     return value
 
 
