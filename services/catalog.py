@@ -35,13 +35,11 @@ class Catalog:
         self.datasets_dir = self.home / "datasets"
         self.models_dir = self.home / "models"
         self.registry = PolicyRegistry(registry)
-        self.registry_path = registry
-        for d in (self.datasets_dir, self.models_dir):
-            d.mkdir(parents=True, exist_ok=True)
+        self.registry_path = registry  # the folders are made by what writes into them: a catalog that only reads writes nothing
 
     # --- datasets -------------------------------------------------------------------------------
     def dataset_names(self) -> list[str]:
-        return sorted(p.name for p in self.datasets_dir.iterdir() if NAME_RE.fullmatch(p.name) and (p / "manifest.json").is_file())
+        return _names_holding(self.datasets_dir, "manifest.json")
 
     def dataset_path(self, name: str, *, exists: bool = True) -> Path:
         path = self.datasets_dir / check_name("dataset", name)
@@ -88,7 +86,7 @@ class Catalog:
 
     # --- models ---------------------------------------------------------------------------------
     def dt_names(self) -> list[str]:
-        return sorted(p.name for p in self.models_dir.iterdir() if NAME_RE.fullmatch(p.name) and (p / MODEL_CARD).is_file())
+        return _names_holding(self.models_dir, MODEL_CARD)
 
     def dt_card(self, name: str) -> dict:
         """A trained model's card; Unreadable naming the file if it is not a readable card."""
@@ -192,7 +190,7 @@ class Catalog:
             raise ValueError(f"model {name!r} already exists (models: {', '.join(self.model_names())})")
         staging = self.models_dir / f".{name}.importing"  # not a model name: renamed into place when complete
         shutil.rmtree(staging, ignore_errors=True)
-        staging.mkdir()
+        staging.mkdir(parents=True)
         for f in ("model.pt", "data.json", "metrics.json"):
             if (run / f).is_file():
                 shutil.copy(run / f, staging / f)
@@ -231,3 +229,10 @@ class Catalog:
 
         dt, _ = load_model_cached(self.models_dir / name / "model.pt")
         return dt, model["card"]
+
+
+def _names_holding(folder: Path, file: str) -> list[str]:
+    """The valid names of ``folder``'s subfolders that hold ``file`` (none when there is no folder yet)."""
+    if not folder.is_dir():
+        return []
+    return sorted(p.name for p in folder.iterdir() if NAME_RE.fullmatch(p.name) and (p / file).is_file())

@@ -19,7 +19,7 @@ def _decision_transformer(model: str, home: Optional[Path], registry: Optional[P
     """(run directory, name, target) of a Decision Transformer given as a run, its model.pt or a
     model name the server's catalog knows; exits naming the problem otherwise."""
     # lazy
-    from services.policy_factory import DT, RANDOM, resolve
+    from services.policy_factory import DT, resolve
 
     path = Path(model)
     try:
@@ -30,16 +30,7 @@ def _decision_transformer(model: str, home: Optional[Path], registry: Optional[P
             from services.catalog import Catalog
             from services.settings import Settings
 
-            from workers.policy_registry import PolicyRegistry
-
-            root = home if home is not None else Settings().home
-            if Path(root).is_dir():
-                source, facts = Catalog(root, registry).source(model, target_rtg=target_rtg)
-            elif model == RANDOM or model in PolicyRegistry(registry).names():  # known without a home (refused below)
-                source, facts = resolve(model, seed=0, greedy=True, target_rtg=target_rtg, registry=registry)
-            else:  # a catalog would create the home: a look inside writes nothing
-                fail(f"unknown model {model!r}: not a training run directory, and there are no models in {root} "
-                     "(no such folder; set --home or CORRIDOR_HOME)", 2)
+            source, facts = Catalog(home if home is not None else Settings().home, registry).source(model, target_rtg=target_rtg)
             name = model
     except (KeyError, ValueError, FileNotFoundError) as exc:
         fail(message(exc) + " (a model is a training run directory, its model.pt, or a model name in CORRIDOR_HOME)", 2)
