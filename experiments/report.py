@@ -160,12 +160,15 @@ def _cost(variant: str, pe: str, results: list[dict]) -> dict:
     model = results[0].get("config", {}).get("model")
     tokens = ModelConfig(**model).tokens_per_step if model else None
     per_kind: dict[str, list[dict]] = {}
+    cpu_time = False
     for r in results:
-        if seconds_per_step(r)[0]:
+        seconds, by_cpu = seconds_per_step(r)
+        cpu_time = cpu_time or by_cpu
+        if seconds:
             per_kind.setdefault(_machine_kind(r), []).append(r)
     return {"model": name, "pe": column, "variant": variant, "pe_mode": pe, "tokens_per_step": tokens,
             "seconds_per_step": {k: float(median_seconds_per_step(v)) for k, v in sorted(per_kind.items())},
-            "cpu_time": any(seconds_per_step(r)[1] for r in results)}
+            "cpu_time": cpu_time}
 
 
 def _cell(row: dict) -> str:

@@ -354,17 +354,20 @@ def load_model(path: Path, device: str = "cpu") -> tuple[DecisionTransformer, Tr
         config = config_from_json(json.loads(saved["config"]))
         model = DecisionTransformer(config.model)
         model.load_state_dict(saved["model"])
-    except pickle.UnpicklingError:  # torch's own message is about weights_only, not the file
-        raise ValueError(f"{path}: not a checkpoint written by `corridor train` (not a torch file of tensors)") from None
-    except EOFError:
-        raise ValueError(f"{path}: not a checkpoint written by `corridor train` (empty, or cut short)") from None
-    except KeyError as exc:
-        raise ValueError(f"{path}: not a checkpoint written by `corridor train` (it has no {exc} entry)") from None
-    except (RuntimeError, IndexError, TypeError, ValueError) as exc:
-        why = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
-        raise ValueError(f"{path}: not a checkpoint written by `corridor train` ({why})") from None
+    except (pickle.UnpicklingError, EOFError, KeyError, RuntimeError, IndexError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: not a checkpoint written by `corridor train` ({_why_not_a_checkpoint(exc)})") from None
     model.eval()
     return model, config
+
+
+def _why_not_a_checkpoint(exc: BaseException) -> str:
+    if isinstance(exc, pickle.UnpicklingError):  # torch's own message is about weights_only, not the file
+        return "not a torch file of tensors"
+    if isinstance(exc, EOFError):
+        return "empty, or cut short"
+    if isinstance(exc, KeyError):
+        return f"it has no {exc} entry"
+    return str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
 
 
 _LOADED: dict[tuple, tuple[DecisionTransformer, TrainConfig]] = {}  # the last _LOADED_MAX used, oldest first

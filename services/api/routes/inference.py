@@ -58,12 +58,12 @@ async def session_step(session_id: JobId, request: Request, sessions: SessionsDe
             raise HTTPException(422, [{"loc": ["query", "reward"], "msg": "a base64 JSON step gives its reward in the body "
                                        "({'frame': ..., 'reward': ...}); the query's reward is for raw frames", "type": "value_error"}])
         try:
-            body.decode("utf-8")
-        except UnicodeDecodeError as exc:  # worded as every other route's body that is not UTF-8
-            raise HTTPException(422, [{"loc": ["body"], "msg": unparsable_because(exc), "type": "json_invalid"}]) from None
-        try:
             step = StepRequest.model_validate_json(body)
         except ValidationError as exc:  # the same detail as every other 422: a list of where and what
+            try:  # (decoded only once the body is refused: a good step's body is not read twice)
+                body.decode("utf-8")
+            except UnicodeDecodeError as bad:  # worded as every other route's body that is not UTF-8
+                raise HTTPException(422, [{"loc": ["body"], "msg": unparsable_because(bad), "type": "json_invalid"}]) from None
             expected = "(expected {'frame': base64, 'reward': float})"
             raise HTTPException(422, [{"loc": ["body", *e["loc"]], "msg": f"{e['msg']} {expected}", "type": e["type"]}
                                       for e in exc.errors()]) from None
