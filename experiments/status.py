@@ -42,6 +42,12 @@ def _same_machine(machine: dict | None, here: dict) -> bool:
     return bool(machine) and all(machine.get(k) == here[k] for k in ("cpu", "amx_bf16", "avx512_bf16"))
 
 
+def machine_label(machine: dict) -> str:
+    """A machine's CPU model and whether it runs bf16 natively, as the status prints them."""
+    native = "AMX-BF16" if machine.get("amx_bf16") else "AVX512-BF16" if machine.get("avx512_bf16") else "no native bf16"
+    return f"{machine.get('cpu', 'unknown CPU')}, {native}"
+
+
 @dataclasses.dataclass
 class RunStatus:
     spec: RunSpec
@@ -128,8 +134,9 @@ def experiment_status(plan: ExperimentPlan, results_dir: Path, runs_dir: Path, *
             return median_seconds_per_step(rates_sibling[variant]), "this machine, another experiment"
         if rates or rates_sibling:
             return median_seconds_per_step([r for rs in (rates or rates_sibling).values() for r in rs]), "this machine, another variant"
-        if rates_elsewhere.get(variant):
-            return median_seconds_per_step(rates_elsewhere[variant]), "another machine"
+        if rates_elsewhere.get(variant):  # named: a CPU of another kind trains at another speed (bf16 or not)
+            machines = sorted({machine_label(r.get("machine") or {}) for r in rates_elsewhere[variant]})
+            return median_seconds_per_step(rates_elsewhere[variant]), f"measured on {'; '.join(machines)}"
         return None, "no measurement"
 
     per_eval = statistics.median(eval_s) if eval_s else None
@@ -175,9 +182,12 @@ def format_status(status: dict) -> str:
         evals = f", {row.evaluations_left} evaluation(s) left" if row.evaluations_left and row.state != "missing" else ""
         lines.append(f"  {row.spec.name:<28} {row.state:<10} {step}{extra}{evals}")
     m = status["machine"]
-    rates = ", ".join(f"{v} {r:.2f}" + (f" ({src})" if src != "this machine" else "") if r else f"{v} ?"
-                      for v, (r, src) in status["seconds_per_step"].items())
-    lines.append(f"seconds per step on this machine ({m['cpu']}, {'AMX-BF16' if m['amx_bf16'] else 'no AMX-BF16'}): {rates}")
+    by_source: dict[str, list[str]] = {}  # the variants whose rates come from one source, said once after them
+    for v, (r, src) in status["seconds_per_step"].items():
+        by_source.setdefault(src if r else "no measurement", []).append(f"{v} {r:.2f}" if r else f"{v} ?")
+    rates = "; ".join(", ".join(figures) + ("" if src in ("this machine", "no measurement") else f" ({src})")
+                      for src, figures in by_source.items())
+    lines.append(f"seconds per step for a run on this machine ({machine_label(m)}): {rates}")
     if status["seconds_per_evaluation"]:
         lines.append(f"seconds per evaluation (100 episodes at one target): {status['seconds_per_evaluation']:.0f}")
     left = status["time_left_s"]

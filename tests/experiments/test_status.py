@@ -60,6 +60,22 @@ def test_states_rates_and_time_left(tmp_path):
     assert "with 2 at once" in text
 
 
+def test_a_rate_measured_only_on_another_kind_of_cpu_names_that_cpu(tmp_path):
+    """A study resumed on a machine of another kind (an EPYC after a Sapphire Rapids, say) has no rate of
+    its own yet: the estimate stands on the other machine's, and says whose, as it may be several times off."""
+    results, runs = tmp_path / "results", tmp_path / "runs"
+    (results / "runs").mkdir(parents=True)
+    elsewhere = {"cpu": "Some Other CPU", "amx_bf16": not this_machine()["amx_bf16"], "avx512_bf16": False}
+    (results / "runs" / "baseline__standard__0.json").write_text(json.dumps(
+        _result("baseline", 0, ["best", "29"], 300.0, elsewhere)))
+    status = experiment_status(PLAN, results, runs, dataset_steps=DATASET_STEPS)
+    native = "AMX-BF16" if elsewhere["amx_bf16"] else "no native bf16"
+    assert status["seconds_per_step"]["baseline"] == (3.0, f"measured on Some Other CPU, {native}")
+    text = format_status(status)
+    assert f"baseline 3.00 (measured on Some Other CPU, {native}); msat ?" in text, text
+    assert f"seconds per step for a run on this machine ({this_machine()['cpu']}, " in text, text
+
+
 def test_a_run_s_cpu_seconds_give_its_rate_and_its_pauses_are_left_out(tmp_path):
     """A study lane paused (SIGSTOP) around the test suite: its wall time counts the pause, its CPU
     time does not. A result with train_cpu_s gives CPU seconds per thread per step; a progress
