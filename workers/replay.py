@@ -1,9 +1,12 @@
 """Episode replays: a recorded episode as a video, with what the policy did beside each frame.
 
 The frames are the observations the policy saw (128 x 72), scaled up 4x nearest-neighbour, with a
-strip underneath: the step, the four sub-actions (turn, move, strafe, attack) and the running
-return. H.264 in MP4 through PyAV, whose wheel ships libx264 (browsers play it in a ``<video>``);
-where no H.264 encoder is there, an animated GIF (written by PyAV's gif encoder).
+strip above: the step, the four sub-actions (turn, move, strafe, attack) and the running return.
+Above, not underneath: a browser draws a ``<video>``'s controls over its bottom ~40 pixels whenever
+the video is paused or hovered, just when a person reads the strip (the dashboard's screenshot
+showed it half hidden); there they cover the game's status bar instead. H.264 in MP4 through
+PyAV, whose wheel ships libx264 (browsers play it in a ``<video>``); where no H.264 encoder is
+there, an animated GIF (written by PyAV's gif encoder).
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 SCALE = 4
-STRIP = 40  # pixels under the frame for the text
+STRIP = 40  # pixels above the frame for the text
 FPS = 9  # frameskip 4 at 35 tics/s: about real time
 TURN, MOVE, STRAFE, ATTACK = ("-", "left", "right"), ("-", "fwd", "back"), ("-", "left", "right"), ("-", "FIRE")
 MEDIA_TYPES = {".mp4": "video/mp4", ".gif": "image/gif"}
@@ -35,7 +38,7 @@ def video_suffix() -> str:
 
 
 def annotate(frame_chw: np.ndarray, step: int, action, running_return: float) -> np.ndarray:
-    """(H*4 + strip, W*4, 3) RGB image of one step."""
+    """(strip + H*4, W*4, 3) RGB image of one step: the text strip, then the frame."""
     import cv2
 
     rgb = np.ascontiguousarray(np.transpose(frame_chw, (1, 2, 0)))
@@ -46,7 +49,7 @@ def annotate(frame_chw: np.ndarray, step: int, action, running_return: float) ->
                 (255, 255, 255), 1, cv2.LINE_AA)
     cv2.putText(strip, f"turn {TURN[t]:5s} move {MOVE[m]:4s} strafe {STRAFE[s]:5s} attack {ATTACK[a]}", (6, 33),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 220, 120), 1, cv2.LINE_AA)
-    return np.concatenate([big, strip], axis=0)
+    return np.concatenate([strip, big], axis=0)
 
 
 def write_video(obs: list[np.ndarray], actions: list, rewards: list[float], path: Path) -> Path:
