@@ -285,7 +285,7 @@ def main() -> None:
         finally:
             ray.shutdown()
         write_ms, codec = shard_writing_ms_per_step(tmp / f"rollout-{runs[0][0]}-{runs[0][1]}")
-        sf = sample_factory_sampler(args.policy, W, E, args.sf_seconds, tmp) if args.sf_seconds else float("nan")
+        sf = sample_factory_sampler(args.policy, W, E, args.sf_seconds, tmp) if args.sf_seconds else None
         raw_e_after = raw_env_steps_per_second(W, args.raw_seconds, E)
         raw_after = raw_env_steps_per_second(W, args.raw_seconds)
     raw, raw_e = (raw_before + raw_after) / 2, (raw_e_before + raw_e_after) / 2
@@ -305,9 +305,10 @@ def main() -> None:
             pss_text += f" (a survivor once another actor exited, its shared pages now its own: max {np.max(r['pss_after_exit']):.0f} MB)"
         print(f"rollout steps/s (expert, inference {m:5s}, {W} Ray actors x {e:2d} envs, {codec} shards) {r['sps']:8.0f}   "
               f"ratio to raw {r['sps'] / raw:.2f}   cores busy {r['cpu_share']:.0%}   {pss_text}")
-    print(f"Sample Factory sampler (SyncSamplingAPI: {W} workers x {E} envs, 2 splits, 1 inference worker, expert weights)"
-          f" {sf:8.0f} agent steps/s = {4 * sf:.0f} frames/s; corridor on the same cores: "
-          + ", ".join(f"{m} x{e} {r['sps'] / sf:.2f}x" for (m, e), r in rollouts.items()))
+    if args.sf_seconds:
+        print(f"Sample Factory sampler (SyncSamplingAPI: {W} workers x {E} envs, 2 splits, 1 inference worker, expert weights)"
+              f" {sf:8.0f} agent steps/s = {4 * sf:.0f} frames/s; corridor on the same cores: "
+              + ", ".join(f"{m} x{e} {r['sps'] / sf:.2f}x" for (m, e), r in rollouts.items()))
     print(f"shard writing ({codec}, whole episodes of the rollout's own frames, 1 core): {write_ms:.3f} ms/step")
     print(f"ceiling: the engines at {E} envs per process ({1e3 * W / raw_e:.3f} core-ms/step) + the policy's "
           f"{POLICY_FLOP_PER_STEP / 1e6:.1f} MFLOP/step at the measured {'bf16' if native else 'fp32'} matmul peak "
