@@ -227,6 +227,16 @@ def test_the_api_docs_render_the_operations_offline(browser, server, shots):
     page.close()
 
 
+def test_the_jobs_page_says_a_finished_rollout_committed_whole_episodes(server):
+    """No browser needed: a rollout stops at the end of an episode, so it commits more steps than it
+    was asked for; the page says so rather than '340 written, 340 committed of 300 steps'."""
+    with server.client(READ) as api:
+        walk = next(j for j in api.get("/v1/rollouts").json() if j["dataset"] == "walk")
+        page = api.get("/ui/fragments/jobs").text
+    assert walk["steps"] > walk["target_steps"] == 300, walk
+    assert f"{walk['steps']} steps committed in {walk['episodes']} whole episodes (300 asked for)" in page, page
+
+
 def test_bad_analysis_and_replay_requests_are_4xx_naming_the_problem(server):
     """No browser needed: the API behind the attention and replay pages."""
     with server.client(WRITE) as api:

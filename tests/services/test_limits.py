@@ -5,6 +5,8 @@ written and committed, bodies Python's JSON parser gives up on, and the API docs
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -65,6 +67,8 @@ def test_a_full_job_queue_is_429_with_retry_after_naming_the_settings(server):
             # progress: steps written by the worker are reported before any is committed (one 20k-step shard)
             job = wait_for(api, f"/v1/rollouts/{running.json()['id']}", done=lambda b: b["steps_written"] > 0 or b["state"] not in ("queued", "running"))
             assert job["state"] == "running" and job["steps"] == 0 < job["steps_written"] <= job["target_steps"] == 50_000, job
+            page = api.get("/ui/fragments/jobs").text  # the jobs page says the same in words (a shard may commit meanwhile)
+            assert re.search(r"\b\d+ of 50000 steps written, \d+ committed, \d+ episodes", page), page
             # a schedule firing meets the same admission rule: skipped and recorded as such, nothing queued
             sid = api.post("/v1/schedules", json={"model": "random", "episodes": 1, "interval_s": 1}).json()["id"]
             try:

@@ -125,8 +125,10 @@ def dataset_fragment(name: Annotated[str, Path(pattern=NAME_PATTERN)], scope: Sc
 def _progress_text(job: dict) -> str:
     p = job["result"] or job["progress"] or {}
     if job["kind"] == "rollout":
-        written = max(p.get("steps_written", 0), p.get("steps", 0))
-        return f"{written} written, {p.get('steps', 0)} committed of {job['params']['request']['steps']} steps, {p.get('episodes', 0)} episodes"
+        written, committed, asked = max(p.get("steps_written", 0), p.get("steps", 0)), p.get("steps", 0), job["params"]["request"]["steps"]
+        if committed >= asked:  # episodes end whole, so a rollout commits a few steps more than it was asked for
+            return f"{committed} steps committed in {p.get('episodes', 0)} whole episodes ({asked} asked for)"
+        return f"{written} of {asked} steps written, {committed} committed, {p.get('episodes', 0)} episodes"
     metrics = p.get("metrics", p)
     if "step" in metrics:
         return f"step {metrics['step']} / {metrics.get('total_steps', '?')}, loss {metrics.get('loss', float('nan')):.3f}"
