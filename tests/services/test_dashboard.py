@@ -227,14 +227,23 @@ def test_the_api_docs_render_the_operations_offline(browser, server, shots):
     page.close()
 
 
-def test_the_jobs_page_says_a_finished_rollout_committed_whole_episodes(server):
-    """No browser needed: a rollout stops at the end of an episode, so it commits more steps than it
-    was asked for; the page says so rather than '340 written, 340 committed of 300 steps'."""
+def test_the_pages_say_counts_and_intervals_in_words(server):
+    """No browser needed. A rollout stops at the end of an episode, so it commits more steps than it
+    was asked for: the jobs page says so rather than '340 written, 340 committed of 300 steps'. A
+    schedule's interval reads 'every 1 day', not 'every 86400 s'."""
     with server.client(READ) as api:
         walk = next(j for j in api.get("/v1/rollouts").json() if j["dataset"] == "walk")
-        page = api.get("/ui/fragments/jobs").text
+        jobs, schedules = api.get("/ui/fragments/jobs").text, api.get("/ui/fragments/schedules").text
     assert walk["steps"] > walk["target_steps"] == 300, walk
-    assert f"{walk['steps']} steps committed in {walk['episodes']} whole episodes (300 asked for)" in page, page
+    assert f"{walk['steps']} steps committed in {walk['episodes']} whole episodes (300 asked for)" in jobs, jobs
+    assert "<td>every 1 day</td>" in schedules and "86400" not in schedules, schedules
+
+
+def test_an_interval_is_said_in_the_largest_whole_unit():
+    from services.api.routes.ui import _every
+
+    assert [_every(s) for s in (86400, 172800, 21600, 5400, 90, 45, 0.5)] == [
+        "every 1 day", "every 2 days", "every 6 h", "every 90 min", "every 90 s", "every 45 s", "every 0.5 s"]
 
 
 def test_bad_analysis_and_replay_requests_are_4xx_naming_the_problem(server):

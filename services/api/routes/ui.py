@@ -41,6 +41,15 @@ def _when(t: float | None) -> str:
     return datetime.datetime.fromtimestamp(t, datetime.timezone.utc).strftime("%Y-%m-%d %H:%M:%S") if t else ""
 
 
+def _every(seconds: float) -> str:
+    """An interval as a person reads it: 'every 1 day', 'every 6 h', 'every 90 min', 'every 45 s'."""
+    for unit, size in (("day", 86400), ("h", 3600), ("min", 60)):
+        if seconds >= size and seconds % size == 0:
+            n = int(seconds // size)
+            return f"every {n} {unit}{'s' if unit == 'day' and n > 1 else ''}"
+    return f"every {seconds:g} s"
+
+
 def _choices(catalog) -> dict:
     """What the forms offer: the names the server knows, and the training choices of their owners."""
     from training.config import PE_MODES, PRESETS, TOKENIZERS  # lazy: keeps start-up fast
@@ -167,7 +176,8 @@ def jobs_fragment(scope: Scope, store: StoreDep, settings: SettingsDep, catalog:
 def schedules_fragment(scope: Scope, store: StoreDep, scheduler: SchedulerDep, catalog: CatalogDep) -> HTMLResponse:
     from services.api.routes.schedules import schedule_view
 
-    rows = [{**v, "next_text": _when(v["next_run"]), "created_text": _when(v["created"]), "last": v["runs"][0] if v["runs"] else None}
+    rows = [{**v, "next_text": _when(v["next_run"]), "created_text": _when(v["created"]), "last": v["runs"][0] if v["runs"] else None,
+             "every_text": _every(v["interval_s"]) if v.get("interval_s") else ""}
             for v in (schedule_view(store, scheduler, s) for s in store.schedules())]
     return _page("schedules.html", schedules=rows, can_write=scope == "write", choices=_choices(catalog))
 
