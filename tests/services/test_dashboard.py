@@ -230,13 +230,16 @@ def test_the_api_docs_render_the_operations_offline(browser, server, shots):
 def test_the_pages_say_counts_and_intervals_in_words(server):
     """No browser needed. A rollout stops at the end of an episode, so it commits more steps than it
     was asked for: the jobs page says so rather than '340 written, 340 committed of 300 steps'. A
-    schedule's interval reads 'every 1 day', not 'every 86400 s'."""
+    schedule's interval reads 'every 1 day', not 'every 86400 s'. A dataset's return is its mean ± std,
+    as an evaluation's is."""
     with server.client(READ) as api:
         walk = next(j for j in api.get("/v1/rollouts").json() if j["dataset"] == "walk")
         jobs, schedules = api.get("/ui/fragments/jobs").text, api.get("/ui/fragments/schedules").text
+        datasets, walk_return = api.get("/ui/fragments/datasets").text, api.get("/v1/datasets/walk").json()["return"]
     assert walk["steps"] > walk["target_steps"] == 300, walk
     assert f"{walk['steps']} steps committed in {walk['episodes']} whole episodes (300 asked for)" in jobs, jobs
     assert "<td>every 1 day</td>" in schedules and "86400" not in schedules, schedules
+    assert f"<td>{walk_return['mean']:.2f} ± {walk_return['std']:.2f}</td>" in datasets, datasets  # as evaluations say it
 
 
 def test_an_interval_is_said_in_the_largest_whole_unit():
