@@ -48,7 +48,7 @@ demo: install
 	  $(BIN)/corridor play --url http://127.0.0.1:$(DEMO_PORT) --token $(DEMO_TOKEN) --model $(EXPERT) || rc=1; \
 	  $(BIN)/python -c "import httpx; httpx.get('http://127.0.0.1:$(DEMO_PORT)/ui').raise_for_status()" || rc=1; \
 	  echo "dashboard of the demo server: http://127.0.0.1:$(DEMO_PORT)/ui  (token $(DEMO_TOKEN))"; \
-	  kill -TERM $$pid; wait $$pid; exit $$rc
+	  kill -TERM $$pid; wait $$pid 2>/dev/null; exit $$rc
 	@echo "demo done: dataset, run and results under $(DEMO_DIR)"
 	@echo "serve it yourself:  CORRIDOR_HOME=$(DEMO_DIR)/home $(BIN)/corridor serve    (prints a token; API docs at http://127.0.0.1:8000/docs)"
 	@echo "dashboard:          http://127.0.0.1:8000/ui   (enter that token)"

@@ -58,9 +58,9 @@ def rollout(
 
     def on_progress(progress) -> None:
         bar.update(min(progress.steps_written, steps) - bar.n)
-        # the bar counts steps written; committed ones (whole shards in the manifest) follow
+        # the bar counts steps written, and says their rate; committed ones (whole shards in the manifest) follow
         bar.set_postfix(written=progress.steps_written, committed=progress.steps, episodes=progress.episodes,
-                        mean_return=f"{progress.mean_return:.2f}", sps=f"{progress.steps_per_second:.0f}")
+                        mean_return=f"{progress.mean_return:.2f}")
 
     stop = threading.Event()
     previous = signal.signal(signal.SIGINT, lambda *_: stop.set())  # first Ctrl-C: stop cleanly
