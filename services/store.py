@@ -167,6 +167,11 @@ class Store:
             c.execute("UPDATE schedule_fires SET job_id = ?, model = ?, detail = ? WHERE schedule_id = ? AND slot = ?",
                       (job_id, model, detail, schedule_id, slot))
 
+    def fire_count(self, schedule_id: str) -> int:
+        """How many times the schedule has fired (:meth:`fires` lists the latest only)."""
+        with self._conn() as c:
+            return c.execute("SELECT COUNT(*) FROM schedule_fires WHERE schedule_id = ?", (schedule_id,)).fetchone()[0]
+
     def fires(self, schedule_id: str, limit: int = 100) -> list[dict]:
         with self._conn() as c:
             rows = c.execute("SELECT * FROM schedule_fires WHERE schedule_id = ? ORDER BY slot DESC LIMIT ?", (schedule_id, limit)).fetchall()

@@ -230,8 +230,8 @@ def test_the_api_docs_render_the_operations_offline(browser, server, shots):
 def test_the_pages_say_counts_and_intervals_in_words(server):
     """No browser needed. A rollout stops at the end of an episode, so it commits more steps than it
     was asked for: the jobs page says so rather than '340 written, 340 committed of 300 steps'. A
-    schedule's interval reads 'every 1 day', not 'every 86400 s'. A dataset's return is its mean ± std,
-    as an evaluation's is."""
+    schedule's interval reads 'every 1 day', not 'every 86400 s', and its runs count every firing. A
+    dataset's return is its mean ± std, as an evaluation's is."""
     with server.client(READ) as api:
         walk = next(j for j in api.get("/v1/rollouts").json() if j["dataset"] == "walk")
         jobs, schedules = api.get("/ui/fragments/jobs").text, api.get("/ui/fragments/schedules").text
@@ -239,6 +239,21 @@ def test_the_pages_say_counts_and_intervals_in_words(server):
     assert walk["steps"] > walk["target_steps"] == 300, walk
     assert f"{walk['steps']} steps committed in {walk['episodes']} whole episodes (300 asked for)" in jobs, jobs
     assert "<td>every 1 day</td>" in schedules and "86400" not in schedules, schedules
+    # a schedule's runs are all its firings, not the 100 its view lists: 120 past ones, written as the scheduler writes them
+    from services.store import Store
+
+    with server.client(WRITE) as api:
+        busy = api.post("/v1/schedules", json={"model": "random", "episodes": 1, "interval_s": 86400}).json()
+    store = Store(server.home / "corridor.db")
+    for slot in range(1, 121):
+        assert store.claim_fire(busy["id"], float(slot))
+        store.record_fire(busy["id"], float(slot), job_id=None, model=None, detail="skipped: the job queue was full")
+    with server.client(READ) as api:
+        assert len(api.get(f"/v1/schedules/{busy['id']}").json()["runs"]) == 100  # the API lists the latest 100
+        row = next(tr for tr in api.get("/ui/fragments/schedules").text.split("<tr>") if busy["id"] in tr)
+    assert "<td>120</td>" in row, row
+    with server.client(WRITE) as api:
+        assert api.delete(f"/v1/schedules/{busy['id']}").status_code == 204
     assert f"<td>{walk_return['mean']:.2f} ± {walk_return['std']:.2f}</td>" in datasets, datasets  # as evaluations say it
 
 
@@ -283,3 +298,55 @@ def test_bad_analysis_and_replay_requests_are_4xx_naming_the_problem(server):
         assert anonymous.get("/ui/fragments/models").status_code == 401
         page = anonymous.get("/ui")
         assert page.status_code == 200 and "tiny-msat" not in page.text  # the shell holds no data
+
+
+def test_a_refresh_keeps_the_forms_as_the_user_left_them_and_updates_the_live_parts(browser, server):
+    """While a job runs its page refreshes every second. The refresh replaces the tables (the rollout's
+    progress moves) and leaves the forms alone: a half-typed name and a submit's error stay. The
+    dataset-name pattern is one the browser compiles, so it checks it (an unescaped '-' made Chromium
+    drop the pattern). The evaluations page refreshes itself too, until its evaluation is done."""
+    page = browser.new_page(viewport={"width": 1100, "height": 900})
+    errors = _console_errors(page)
+    refreshes = []
+    page.on("request", lambda r: refreshes.append(r.url) if r.url.endswith("/ui/fragments/jobs") else None)
+
+    def wait_for_refreshes(n: int) -> None:
+        goal, deadline = len(refreshes) + n, time.time() + 30
+        while len(refreshes) < goal and time.time() < deadline:
+            page.wait_for_timeout(100)
+        assert len(refreshes) >= goal, f"{len(refreshes)} refreshes, wanted {goal}"
+
+    with server.client(WRITE) as api:
+        running = api.post("/v1/rollouts", json={"dataset": "long-walk", "policy": "random", "steps": 50_000, "workers": 0,
+                                                 "envs_per_worker": 1}).json()
+        try:
+            _enter(page, server, WRITE)
+            page.goto(f"{server.url}/ui#jobs")
+            page.wait_for_selector("table.jobs.rollouts span[data-poll], [data-poll]", state="attached")
+            rollout = page.locator("form[data-post='/v1/rollouts']")
+            name = rollout.locator("input[name=dataset]")
+            name.fill("Bad Name")
+            assert name.evaluate("i => i.checkValidity()") is False, "the browser does not check the name's pattern"
+            name.fill("walk")  # taken: 409
+            rollout.locator("button").click()
+            rollout.locator(".error-box").wait_for()
+            page.fill("form[data-post='/v1/trainings'] input[name=name]", "half-typ")
+            before = page.inner_text("table.jobs.rollouts")
+            page.wait_for_function("before => document.querySelector('table.jobs.rollouts').innerText !== before", arg=before,
+                                   timeout=30_000)  # the progress moved: the live part was replaced
+            wait_for_refreshes(2)
+            assert "already exists" in rollout.locator(".error-box").inner_text()
+            assert name.input_value() == "walk"
+            assert page.input_value("form[data-post='/v1/trainings'] input[name=name]") == "half-typ"
+        finally:
+            api.delete(f"/v1/rollouts/{running['id']}")
+            wait_for(api, f"/v1/rollouts/{running['id']}")
+    page.goto(f"{server.url}/ui#evaluations")
+    evaluate = page.locator("form[data-post='/v1/evaluations']")
+    evaluate.locator("select[name=model]").select_option("random")
+    evaluate.locator("input[name=episodes]").fill("2")
+    evaluate.locator("input[name=record]").fill("0")
+    evaluate.locator("button").click()
+    page.wait_for_selector("table.evaluations tr:has(td:text-is('random')) .state-succeeded", timeout=120_000)  # no reload
+    assert errors == ["Failed to load resource: the server responded with a status of 409 (Conflict)"], errors  # the taken name
+    page.close()

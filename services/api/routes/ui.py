@@ -11,6 +11,7 @@ them as choices.
 """
 
 import datetime
+import time
 from pathlib import Path as FilePath
 from typing import Annotated
 
@@ -22,6 +23,7 @@ from datasets.names import NAME_PATTERN
 from services.api import charts
 from services.api.deps import CatalogDep, JobId, SchedulerDep, SettingsDep, StoreDep, read_scope, reading
 from services.errors import NotFound
+from services.store import ACTIVE  # a page showing a job in one of these states refreshes itself (app.js: data-poll)
 from services.policy_factory import DT, RANDOM
 from training.action_structure import cached_analysis
 from workers.policy_knobs import INFERENCE_MODES
@@ -31,6 +33,9 @@ TEMPLATES = Environment(loader=FileSystemLoader(HERE / "templates"), autoescape=
 Scope = Annotated[str, Depends(read_scope)]
 
 router = APIRouter(include_in_schema=False)
+
+
+SCHEDULE_POLL_AHEAD_S = 60  # the schedules page refreshes itself while a firing is this close, or its evaluation runs
 
 
 def _page(name: str, **context) -> HTMLResponse:
@@ -100,7 +105,8 @@ def models_fragment(scope: Scope, catalog: CatalogDep, store: StoreDep) -> HTMLR
 def evaluations_fragment(scope: Scope, store: StoreDep, catalog: CatalogDep) -> HTMLResponse:
     rows = [{**j, "model": j["params"]["request"]["model"], "request": j["params"]["request"], "created_text": _when(j["created"])}
             for j in store.jobs("evaluation", limit=200)]
-    return _page("evaluations.html", evaluations=rows, can_write=scope == "write", choices=_choices(catalog))
+    return _page("evaluations.html", evaluations=rows, can_write=scope == "write", choices=_choices(catalog),
+                 active=any(r["state"] in ACTIVE for r in rows))
 
 
 @router.get("/ui/fragments/evaluations/{job_id}")
@@ -166,7 +172,7 @@ def jobs_fragment(scope: Scope, store: StoreDep, settings: SettingsDep, catalog:
                        "committed": min(100.0, 100 * p.get("steps", 0) / target)}
             rows.append({**j, "name": j["params"]["request"].get(key) or j["params"].get(key), "progress_text": _progress_text(j),
                          "curve": curve, "bar": bar})
-            active |= j["state"] in ("queued", "running")
+            active |= j["state"] in ACTIVE
         groups.append((kind, rows))
     return _page("jobs.html", groups=groups, can_write=scope == "write", active=active, choices=_choices(catalog),
                  max_workers=settings.max_rollout_workers, max_envs=settings.max_envs_per_request)
@@ -177,9 +183,11 @@ def schedules_fragment(scope: Scope, store: StoreDep, scheduler: SchedulerDep, c
     from services.api.routes.schedules import schedule_view
 
     rows = [{**v, "next_text": _when(v["next_run"]), "created_text": _when(v["created"]), "last": v["runs"][0] if v["runs"] else None,
-             "every_text": _every(v["interval_s"]) if v.get("interval_s") else ""}
+             "every_text": _every(v["interval_s"]) if v.get("interval_s") else "", "runs_total": store.fire_count(v["id"])}
             for v in (schedule_view(store, scheduler, s) for s in store.schedules())]
-    return _page("schedules.html", schedules=rows, can_write=scope == "write", choices=_choices(catalog))
+    soon = time.time() + SCHEDULE_POLL_AHEAD_S
+    active = any((r["last"] and r["last"]["state"] in ACTIVE) or (r["next_run"] is not None and r["next_run"] <= soon) for r in rows)
+    return _page("schedules.html", schedules=rows, can_write=scope == "write", choices=_choices(catalog), active=active)
 
 
 @router.get("/ui/fragments/attention")
@@ -190,7 +198,7 @@ def attention_fragment(scope: Scope, store: StoreDep, catalog: CatalogDep) -> HT
         rows.append({**j, "request": j["params"]["request"],
                      "rollout": list(zip(result.get("types", []), (result.get("rollout") or {}).get("values", [])))})
     return _page("attention.html", analyses=rows, can_write=scope == "write", choices=_choices(catalog),
-                 active=any(r["state"] in ("queued", "running") for r in rows))
+                 active=any(r["state"] in ACTIVE for r in rows))
 
 
 @router.get("/ui/fragments/attention/{job_id}")

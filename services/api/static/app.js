@@ -36,9 +36,13 @@ async function errorHtml(response, title) {
   return `<div class="error-box"><b>${text(title)}</b> (${response.status})${items}</div>`;
 }
 
+// A page's live parts ([data-live]: tables, states, progress) are what a refresh replaces while its jobs run
+// ([data-poll]); its forms stay as the user left them, half-typed values and result messages included.
 let timer = null;
 let shown = 0;  // which call of show() may still write #main: only the latest (an older, slower fragment is dropped)
-async function show() {
+const POLL_MS = 1000;
+const RETRY_MS = 3000;  // after a refresh the server did not answer
+async function show(refresh = false) {
   clearTimeout(timer);
   const mine = ++shown;
   if (!token()) { askToken("enter a token to see the dashboard"); return; }
@@ -51,24 +55,53 @@ async function show() {
       PAGES.map((p) => `<a href="#${p}">${p}</a>`).join(", ") + "</p></div>";
     return;
   }
-  const response = await api("/ui/fragments/" + route);
-  const html = response.ok ? await response.text() : await errorHtml(response, `"${route}" cannot be shown`);
+  let response, html;
+  try {
+    response = await api("/ui/fragments/" + route);
+    html = response.ok ? await response.text() : await errorHtml(response, `"${route}" cannot be shown`);
+  } catch (error) {
+    if (error.message === "401" || mine !== shown) return;  // asked for a token again, or the user moved on
+    const notice = `<div class="error-box stale"><b>the server did not answer</b> <p>${text(String(error))}; trying again</p></div>`;
+    if (refresh) { main.querySelector(".stale")?.remove(); main.insertAdjacentHTML("afterbegin", notice); } else main.innerHTML = notice;
+    timer = setTimeout(() => show(refresh), RETRY_MS);
+    return;
+  }
   if (mine !== shown) return;  // the user moved on while this page loaded
-  main.innerHTML = html;
-  if (!response.ok) return;
-  hydrate(main);
-  if (main.querySelector("[data-poll]")) timer = setTimeout(show, 1000);  // live progress of running jobs
+  main.querySelector(".stale")?.remove();
+  if (!response.ok) {
+    if (refresh) { main.insertAdjacentHTML("afterbegin", html.replace('class="error-box"', 'class="error-box stale"')); timer = setTimeout(() => show(true), RETRY_MS); }
+    else main.innerHTML = html;
+    return;
+  }
+  const page = document.createElement("template");
+  page.innerHTML = html;
+  const polls = page.content.querySelector("[data-poll]") !== null;
+  const now = [...main.querySelectorAll("[data-live]")], next = [...page.content.querySelectorAll("[data-live]")];
+  if (refresh && now.length > 0 && now.length === next.length) {
+    now.forEach((el, i) => { el.replaceWith(next[i]); hydrate(next[i]); });
+  } else {
+    main.replaceChildren(page.content);
+    hydrate(main);
+  }
+  if (polls) timer = setTimeout(() => show(true), POLL_MS);  // live progress of running jobs
 }
+
+// Where a control's message goes: after the live part holding it, which a refresh would replace.
+function besideLive(el) { return el.closest("[data-live]") || el; }
 
 function hydrate(root) {
   for (const el of root.querySelectorAll("[data-src]")) {  // media with the bearer header, as object URLs
-    api(el.dataset.src).then((r) => r.blob()).then((b) => { el.src = URL.createObjectURL(b); });
+    api(el.dataset.src).then(async (r) => {
+      if (r.ok) { el.src = URL.createObjectURL(await r.blob()); return; }
+      el.insertAdjacentHTML("afterend", await errorHtml(r, `${el.dataset.src} cannot be shown`));
+      el.remove();
+    }).catch(() => { /* 401: asked for a token again */ });
   }
   for (const button of root.querySelectorAll("[data-cancel], [data-delete]")) {
     button.onclick = async () => {
       const r = await api(button.dataset.cancel || button.dataset.delete, { method: "DELETE" });
-      if (!r.ok) { button.insertAdjacentHTML("afterend", await errorHtml(r, "refused")); return; }
-      show();
+      if (!r.ok) { besideLive(button).insertAdjacentHTML("afterend", await errorHtml(r, "refused")); return; }
+      show(true);
     };
   }
   for (const f of root.querySelectorAll("form[data-post]")) {
@@ -81,8 +114,10 @@ function hydrate(root) {
       }
       // getAttribute: a form's named controls shadow its properties (an input named "dataset" is form.dataset)
       const r = await api(f.getAttribute("data-post"), { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
-      f.querySelector(".result").innerHTML = r.ok ? "submitted" : await errorHtml(r, "not submitted");
-      if (r.ok) setTimeout(show, 500);
+      const message = r.ok ? "submitted" : await errorHtml(r, "not submitted");
+      if (f.closest("[data-live]")) besideLive(f).insertAdjacentHTML("afterend", `<div class="result">${message}</div>`);
+      else f.querySelector(".result").innerHTML = message;
+      if (r.ok) setTimeout(() => show(true), 500);
     };
   }
 }
@@ -94,5 +129,5 @@ form.onsubmit = (event) => {
   show();
 };
 logout.onclick = () => { sessionStorage.removeItem(KEY); askToken("logged out: the token is gone from this tab"); };
-window.addEventListener("hashchange", show);
+window.addEventListener("hashchange", () => show());  // a new page: drawn whole
 show();
