@@ -68,7 +68,8 @@ class Settings(BaseSettings):
     with benchmarks/bench_serving.py on 2 cores when micro-batching came (e7617b5): one client steps as
     fast with 1 as with 2, 8 concurrent clients get 1.4x the steps/s (two 1-thread batches run side by
     side), and beside a process burning a core p99 stays ~13 ms against ~20 ms (2 threads wait on the
-    preempted one); later runs in the README's "Measured on this machine" agree (p99 9.0 against 19.7 ms)"""
+    preempted one); on an AVX2-only EPYC, both in one sitting, 8 clients got 223 against 158 steps/s and
+    p99 beside the neighbour was 21.5 against 22.2 ms (the README's "Measured" section)"""
     batch_wait_ms: float = Field(2.0, ge=0, le=1000)
     """how long a session step (or /v1/act) may wait for concurrent ones of its model to share its forward pass"""
     job_poll_s: float = Field(0.5, gt=0)
