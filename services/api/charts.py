@@ -15,32 +15,42 @@ W, H, PAD = 420, 190, 40
 TICKS = 5  # tick values per axis
 
 
-def _nice(lo: float, hi: float, n: int = TICKS) -> tuple[list[float], int]:
-    """About ``n`` round tick values covering [lo, hi] (steps of 1, 2 or 5 times a power of ten), and
-    the decimals that write them all alike."""
-    span = max(hi - lo, 1e-9)
-    raw = span / max(n - 1, 1)
+def _step(lo: float, hi: float, n: int = TICKS, whole: bool = False) -> float:
+    """The tick step for about ``n`` round values over [lo, hi]: 1, 2 or 5 times a power of ten (at
+    least 1 where the values are counts, ``whole``)."""
+    raw = max(hi - lo, 1e-9) / max(n - 1, 1)
     power = 10 ** np.floor(np.log10(raw))
     step = next(m * power for m in (1, 2, 5, 10) if m * power >= raw)
+    return max(step, 1.0) if whole else step
+
+
+def _nice(lo: float, hi: float, n: int = TICKS, whole: bool = False) -> tuple[list[float], int]:
+    """About ``n`` round tick values covering [lo, hi] (steps of 1, 2 or 5 times a power of ten; whole
+    numbers where ``whole``), and the decimals that write them all alike."""
+    step = _step(lo, hi, n, whole)
     first = np.ceil(lo / step - 1e-9) * step
     decimals = max(0, int(-np.floor(np.log10(step) + 1e-9)))
     return [float(v) + 0.0 for v in np.arange(first, hi + step * 1e-6, step)], decimals  # + 0.0: no "-0"
 
 
-def _axes(x0: float, x1: float, y0: float, y1: float, px) -> str:
-    """Tick marks and values on both axes; ``px(x, y)`` maps data to pixels."""
+def _axes(x0: float, x1: float, y0: float, y1: float, px, whole_y: bool = False) -> str:
+    """Tick marks and values on both axes (whole numbers on y where ``whole_y``); ``px(x, y)`` maps data to pixels."""
     out = ""
     xs, dx = _nice(x0, x1)
     for v in xs:
         a, _ = px(v, y0)
         out += (f'<line x1="{a:.1f}" y1="{H - PAD}" x2="{a:.1f}" y2="{H - PAD + 4}" class="axis"/>'
                 f'<text x="{a:.1f}" y="{H - PAD + 14}" text-anchor="middle" class="tick">{v:.{dx}f}</text>')
-    ys, dy = _nice(y0, y1)
+    ys, dy = _nice(y0, y1, whole=whole_y)
     for v in ys:
         _, b = px(x0, v)
         out += (f'<line x1="{PAD - 4}" y1="{b:.1f}" x2="{PAD}" y2="{b:.1f}" class="axis"/>'
                 f'<text x="{PAD - 6}" y="{b + 3:.1f}" text-anchor="end" class="tick">{v:.{dy}f}</text>')
     return out
+
+
+def _ylabel(text: str) -> str:
+    return f'<text x="10" y="{H / 2}" class="l" transform="rotate(-90 10 {H / 2})" text-anchor="middle">{escape(text)}</text>' if text else ""
 
 
 def _frame(title: str, xlabel: str, body: str, kind: str) -> str:
@@ -60,7 +70,8 @@ def histogram(values, title: str, xlabel: str, bins: int = 20) -> str:
     if hi - lo < 1e-9:
         lo, hi = lo - 0.5, hi + 0.5
     counts, edges = np.histogram(values, bins=bins, range=(lo, hi))
-    top = max(int(counts.max()), 1)
+    step = _step(0, max(int(counts.max()), 1), whole=True)
+    top = float(np.ceil(max(int(counts.max()), 1) / step) * step)  # the axis ends on a tick, so the tallest bar is read off one
     bw = (W - PAD - 8) / bins
     bars = "".join(
         f'<rect class="bar" x="{PAD + i * bw:.1f}" y="{H - PAD - c / top * (H - PAD - 24):.1f}" width="{bw - 1:.1f}" '
@@ -69,20 +80,20 @@ def histogram(values, title: str, xlabel: str, bins: int = 20) -> str:
     def px(x, y):
         return PAD + (x - lo) / (hi - lo) * (W - PAD - 8), H - PAD - y / top * (H - PAD - 24)
 
-    ticks = _axes(lo, hi, 0, top, px) + f'<text x="10" y="{H / 2}" class="l" transform="rotate(-90 10 {H / 2})" text-anchor="middle">episodes</text>'
+    ticks = _axes(lo, hi, 0, top, px, whole_y=True) + _ylabel("episodes")
     return _frame(title, xlabel, bars + ticks, "histogram")
 
 
 def lines(series: list[tuple[list[float], list[float], str]], title: str, xlabel: str,
-          marks: list[tuple[float, float]] | None = None) -> str:
+          marks: list[tuple[float, float]] | None = None, ylabel: str = "") -> str:
     """Line chart of ``(xs, ys, label)`` series; ``marks`` are points drawn as diamonds (e.g. scheduled runs)."""
     xs = [x for s in series for x in s[0]] + [m[0] for m in marks or []]
     ys = [y for s in series for y in s[1]] + [m[1] for m in marks or []]
     if not xs:
         return _frame(title + " (no data)", xlabel, "", "lines")
     x0, x1, y0, y1 = min(xs), max(xs), min(ys), max(ys)
-    if x1 <= x0:  # one point: a unit range around it, so its value sits between ticks
-        x0, x1 = x0 - 0.5, x1 + 0.5
+    if x1 <= x0:  # one point: a unit range from it (around it, x would go below its origin: "-0.5 minutes")
+        x1 = x0 + 1
     if y1 <= y0:
         y0, y1 = y0 - 0.5, y1 + 0.5
 
@@ -97,5 +108,5 @@ def lines(series: list[tuple[list[float], list[float], str]], title: str, xlabel
     for x, y in marks or []:
         a, b = px(x, y)
         body += f'<path class="mark" d="M{a:.1f},{b - 5:.1f} l5,5 l-5,5 l-5,-5 z"><title>scheduled</title></path>'
-    body += _axes(x0, x1, y0, y1, px)
+    body += _axes(x0, x1, y0, y1, px) + _ylabel(ylabel)
     return _frame(title, xlabel, body, "lines")

@@ -46,6 +46,12 @@ def _when(t: float | None) -> str:
     return datetime.datetime.fromtimestamp(t, datetime.timezone.utc).strftime("%Y-%m-%d %H:%M:%S") if t else ""
 
 
+def _time_unit(span_s: float) -> tuple[str, float]:
+    """The unit a time axis over ``span_s`` seconds reads in, and its seconds: minutes up to 2 hours,
+    hours up to 2 days, then days."""
+    return ("minutes", 60.0) if span_s <= 7200 else ("hours", 3600.0) if span_s <= 172800 else ("days", 86400.0)
+
+
 def _every(seconds: float) -> str:
     """An interval as a person reads it: 'every 1 day', 'every 6 h', 'every 90 min', 'every 45 s'."""
     for unit, size in (("day", 86400), ("h", 3600), ("min", 60)):
@@ -92,11 +98,12 @@ def models_fragment(scope: Scope, catalog: CatalogDep, store: StoreDep) -> HTMLR
         history = None
         if mine:
             t0 = mine[0]["finished"]
-            xs = [(j["finished"] - t0) / 60 for j in mine]
+            unit, size = _time_unit(mine[-1]["finished"] - t0)
+            xs = [(j["finished"] - t0) / size for j in mine]
             ys = [j["result"]["return_mean"] for j in mine]
             marks = [(x, y) for x, y, j in zip(xs, ys, mine) if j["schedule_id"]]
             history = charts.lines([(xs, ys, "return")], f"evaluations of {m['name']} (diamonds: scheduled)",
-                                   f"minutes since {_when(t0)} UTC", marks)
+                                   f"{unit} since {_when(t0)} UTC", marks, ylabel="mean return")
         models.append({**m, "history": history})
     return _page("models.html", models=models)
 
@@ -164,7 +171,7 @@ def jobs_fragment(scope: Scope, store: StoreDep, settings: SettingsDep, catalog:
                 if path.is_file():
                     points = read_curve(path)
                     curve = charts.lines([([p["step"] for p in points], [p["loss"] for p in points], "loss")],
-                                         f"loss of {j['params']['name']}", "step")
+                                         f"loss of {j['params']['name']}", "step", ylabel="loss")
             bar = None
             if kind == "rollout":
                 p, target = j["result"] or j["progress"] or {}, j["params"]["request"]["steps"]
