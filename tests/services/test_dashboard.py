@@ -11,6 +11,7 @@ and the project's test extras (`pip install -e .[test]`, which `make test` runs)
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import time
 from pathlib import Path
@@ -255,6 +256,20 @@ def test_the_pages_say_counts_and_intervals_in_words(server):
     with server.client(WRITE) as api:
         assert api.delete(f"/v1/schedules/{busy['id']}").status_code == 204
     assert f"<td>{walk_return['mean']:.2f} ± {walk_return['std']:.2f}</td>" in datasets, datasets  # as evaluations say it
+
+
+def test_the_rollout_form_s_bounds_are_the_server_s(server):
+    """No browser needed: the form's max on steps, workers, envs per worker and seed is the last value the API
+    takes (one more is a 422), so the browser's own check and the server's agree."""
+    with server.client(WRITE) as api:
+        form = api.get("/ui/fragments/jobs").text
+        bounds = {name: int(m) for name, m in re.findall(r'<input name="(steps|workers|envs_per_worker|seed)"[^>]* max="(\d+)"', form)}
+        assert set(bounds) == {"steps", "workers", "envs_per_worker", "seed"}, form
+        base = {"dataset": "never-made", "policy": "random", "steps": 1, "workers": 0, "envs_per_worker": 1, "seed": 0}
+        for name, top in bounds.items():
+            r = api.post("/v1/rollouts", json={**base, name: top + 1})
+            assert r.status_code == 422 and name in r.text, (name, top, r.status_code, r.text)
+    assert not (server.home / "datasets" / "never-made").exists()
 
 
 def test_an_interval_is_said_in_the_largest_whole_unit():

@@ -22,6 +22,7 @@ from jinja2 import Environment, FileSystemLoader, select_autoescape
 from datasets.names import NAME_PATTERN
 from services.api import charts
 from services.api.deps import CatalogDep, JobId, SchedulerDep, SettingsDep, StoreDep, read_scope, reading
+from services.api.schemas import RolloutRequest
 from services.errors import NotFound
 from services.store import ACTIVE  # a page showing a job in one of these states refreshes itself (app.js: data-poll)
 from services.policy_factory import DT, RANDOM
@@ -181,8 +182,11 @@ def jobs_fragment(scope: Scope, store: StoreDep, settings: SettingsDep, catalog:
                          "curve": curve, "bar": bar})
             active |= j["state"] in ACTIVE
         groups.append((kind, rows))
+    bounds = RolloutRequest.model_json_schema()["properties"]  # the request's own bounds, then the server's settings
     return _page("jobs.html", groups=groups, can_write=scope == "write", active=active, choices=_choices(catalog),
-                 max_workers=settings.max_rollout_workers, max_envs=settings.max_envs_per_request)
+                 max_workers=settings.max_rollout_workers, max_steps=settings.max_rollout_steps,
+                 max_envs=min(settings.max_envs_per_request, bounds["envs_per_worker"]["maximum"]),
+                 max_seed=bounds["seed"]["maximum"])
 
 
 @router.get("/ui/fragments/schedules")
