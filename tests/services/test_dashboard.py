@@ -338,6 +338,9 @@ def test_a_refresh_keeps_the_forms_as_the_user_left_them_and_updates_the_live_pa
             _enter(page, server, WRITE)
             page.goto(f"{server.url}/ui#jobs")
             page.wait_for_selector("table.jobs.rollouts span[data-poll], [data-poll]", state="attached")
+            # what a screen reader is told: which job a cancel button stops, how far a rollout has come
+            assert page.get_by_role("button", name=f"cancel rollout {running['id']}").count() == 1
+            assert page.get_by_role("progressbar", name="steps committed").count() >= 2  # walk's and this one's
             rollout = page.locator("form[data-post='/v1/rollouts']")
             name = rollout.locator("input[name=dataset]")
             name.fill("Bad Name")

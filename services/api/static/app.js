@@ -115,7 +115,7 @@ function hydrate(root) {
       // getAttribute: a form's named controls shadow its properties (an input named "dataset" is form.dataset)
       const r = await api(f.getAttribute("data-post"), { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
       const message = r.ok ? "submitted" : await errorHtml(r, "not submitted");
-      if (f.closest("[data-live]")) besideLive(f).insertAdjacentHTML("afterend", `<div class="result">${message}</div>`);
+      if (f.closest("[data-live]")) besideLive(f).insertAdjacentHTML("afterend", `<div class="result" role="status">${message}</div>`);
       else f.querySelector(".result").innerHTML = message;
       if (r.ok) setTimeout(() => show(true), 500);
     };
