@@ -84,6 +84,7 @@ def test_eval_records_the_first_episodes_as_videos_of_what_was_seen(tiny_runs, t
     import av
 
     from workers.env import DeadlyCorridorEnv
+    from workers.replay import STRIP
 
     videos = tmp_path / "replays"
     result = json.loads(run_cli("eval", "--model", tiny_runs / "msat", "--episodes", "3", "--seed", "1", "--record", "2",
@@ -99,8 +100,8 @@ def test_eval_records_the_first_episodes_as_videos_of_what_was_seen(tiny_runs, t
             assert len(frames) == result["lengths"][k]  # one video frame per step
             first, _ = env.reset(seed=result["seeds"][k])  # the episode's own first observation, scaled up 4x
             seen = np.repeat(np.repeat(np.transpose(first, (1, 2, 0)), 4, 0), 4, 1).astype(np.float64)
-            assert np.abs(frames[0][:288].astype(np.float64) - seen).mean() < 8  # H.264 is lossy, not another frame
-            assert frames[0][288:].mean() < 60  # the dark text strip underneath
+            assert np.abs(frames[0][STRIP:].astype(np.float64) - seen).mean() < 8  # H.264 is lossy, not another frame
+            assert frames[0][:STRIP].mean() < 60  # the dark text strip above it
     finally:
         env.close()
     proc = run_cli("eval", "--model", "random", "--episodes", "2", "--record", "3", "--record-to", tmp_path / "x", check=False)
