@@ -23,7 +23,7 @@ install: $(BIN)/.installed
 TEST_WORKERS ?= 2
 
 test: install
-	$(BIN)/python -m pytest -q $(if $(filter-out 1,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadfile)
+	$(BIN)/python -m pytest -q --durations=15 $(if $(filter-out 1,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadfile)
 
 EXPERT ?= deadly-corridor-appo
 
