@@ -24,8 +24,8 @@ from services.api import charts
 from services.api.deps import CatalogDep, JobId, SchedulerDep, SettingsDep, StoreDep, read_scope, reading
 from services.api.schemas import RolloutRequest
 from services.errors import NotFound
-from services.store import ACTIVE  # a page showing a job in one of these states refreshes itself (app.js: data-poll)
 from services.policy_factory import DT, RANDOM
+from services.store import ACTIVE  # a page showing a job in one of these states refreshes itself (app.js: data-poll)
 from training.action_structure import cached_analysis
 from workers.policy_knobs import INFERENCE_MODES
 
