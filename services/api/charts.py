@@ -70,8 +70,9 @@ def histogram(values, title: str, xlabel: str, bins: int = 20) -> str:
     if hi - lo < 1e-9:
         lo, hi = lo - 0.5, hi + 0.5
     counts, edges = np.histogram(values, bins=bins, range=(lo, hi))
-    step = _step(0, max(int(counts.max()), 1), whole=True)
-    top = float(np.ceil(max(int(counts.max()), 1) / step) * step)  # the axis ends on a tick, so the tallest bar is read off one
+    peak = max(int(counts.max()), 1)
+    step = _step(0, peak, whole=True)
+    top = float(np.ceil(peak / step) * step)  # the axis ends on a tick, so the tallest bar is read off one
     bw = (W - PAD - 8) / bins
     bars = "".join(
         f'<rect class="bar" x="{PAD + i * bw:.1f}" y="{H - PAD - c / top * (H - PAD - 24):.1f}" width="{bw - 1:.1f}" '

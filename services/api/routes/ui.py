@@ -11,6 +11,7 @@ them as choices.
 """
 
 import datetime
+import functools
 import time
 from pathlib import Path as FilePath
 from typing import Annotated
@@ -45,6 +46,12 @@ def _page(name: str, **context) -> HTMLResponse:
 
 def _when(t: float | None) -> str:
     return datetime.datetime.fromtimestamp(t, datetime.timezone.utc).strftime("%Y-%m-%d %H:%M:%S") if t else ""
+
+
+@functools.cache
+def _rollout_bounds() -> dict:
+    """The rollout request's JSON-schema properties, built once (the jobs page asks every second while a job runs)."""
+    return RolloutRequest.model_json_schema()["properties"]
 
 
 def _time_unit(span_s: float) -> tuple[str, float]:
@@ -182,7 +189,7 @@ def jobs_fragment(scope: Scope, store: StoreDep, settings: SettingsDep, catalog:
                          "curve": curve, "bar": bar})
             active |= j["state"] in ACTIVE
         groups.append((kind, rows))
-    bounds = RolloutRequest.model_json_schema()["properties"]  # the request's own bounds, then the server's settings
+    bounds = _rollout_bounds()  # the request's own bounds, then the server's settings
     return _page("jobs.html", groups=groups, can_write=scope == "write", active=active, choices=_choices(catalog),
                  max_workers=settings.max_rollout_workers, max_steps=settings.max_rollout_steps,
                  max_envs=min(settings.max_envs_per_request, bounds["envs_per_worker"]["maximum"]),

@@ -55,24 +55,25 @@ async function show(refresh = false) {
       PAGES.map((p) => `<a href="#${p}">${p}</a>`).join(", ") + "</p></div>";
     return;
   }
+  // a refresh that fails keeps the page under a notice and tries again; a new page that fails is the error
+  const failed = (html, retry) => {
+    main.querySelector(".stale")?.remove();
+    if (refresh) main.insertAdjacentHTML("afterbegin", `<div class="stale">${html}</div>`);
+    else main.innerHTML = html;
+    if (refresh || retry) timer = setTimeout(() => show(refresh), RETRY_MS);
+  };
   let response, html;
   try {
     response = await api("/ui/fragments/" + route);
     html = response.ok ? await response.text() : await errorHtml(response, `"${route}" cannot be shown`);
   } catch (error) {
     if (error.message === "401" || mine !== shown) return;  // asked for a token again, or the user moved on
-    const notice = `<div class="error-box stale"><b>the server did not answer</b> <p>${text(String(error))}; trying again</p></div>`;
-    if (refresh) { main.querySelector(".stale")?.remove(); main.insertAdjacentHTML("afterbegin", notice); } else main.innerHTML = notice;
-    timer = setTimeout(() => show(refresh), RETRY_MS);
+    failed(`<div class="error-box"><b>the server did not answer</b> <p>${text(String(error))}; trying again</p></div>`, true);
     return;
   }
   if (mine !== shown) return;  // the user moved on while this page loaded
+  if (!response.ok) { failed(html, false); return; }
   main.querySelector(".stale")?.remove();
-  if (!response.ok) {
-    if (refresh) { main.insertAdjacentHTML("afterbegin", html.replace('class="error-box"', 'class="error-box stale"')); timer = setTimeout(() => show(true), RETRY_MS); }
-    else main.innerHTML = html;
-    return;
-  }
   const page = document.createElement("template");
   page.innerHTML = html;
   const polls = page.content.querySelector("[data-poll]") !== null;
@@ -115,7 +116,8 @@ function hydrate(root) {
       // getAttribute: a form's named controls shadow its properties (an input named "dataset" is form.dataset)
       const r = await api(f.getAttribute("data-post"), { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
       const message = r.ok ? "submitted" : await errorHtml(r, "not submitted");
-      if (f.closest("[data-live]")) besideLive(f).insertAdjacentHTML("afterend", `<div class="result" role="status">${message}</div>`);
+      const live = f.closest("[data-live]");  // a refresh would replace the form's own result span
+      if (live) live.insertAdjacentHTML("afterend", `<div class="result" role="status">${message}</div>`);
       else f.querySelector(".result").innerHTML = message;
       if (r.ok) setTimeout(() => show(true), 500);
     };
