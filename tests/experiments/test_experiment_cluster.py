@@ -41,7 +41,7 @@ episode_epsilons = [0.0, 1.0]
 regime = "tinymix"
 combos = ["baseline/standard", "msat/standard"]
 seeds = 1
-overrides = { epochs = 6 }   # 150 optimizer steps: long enough to kill a node in the middle of one
+overrides = { epochs = 3 }   # 75 optimizer steps (~10 s on one EPYC thread): long enough to kill a node in the middle of one
 """
 MAY_DIFFER = {"node", "train_wall_s", "train_cpu_s", "train_session_s", "checkpoint_sha256", "code"}
 
