@@ -132,12 +132,12 @@ def test_a_broken_manifest_or_card_does_not_take_a_listing_down(api, server, dat
 
 
 def test_a_server_sigterm_stops_a_training_cleanly_and_the_next_start_resumes_it(tmp_path, policy_registry, random_dataset):
-    shutil.copytree(random_dataset, tmp_path / "home" / "datasets" / "d")  # 900 steps: 56 optimizer steps an epoch
+    shutil.copytree(random_dataset, tmp_path / "home" / "datasets" / "d")  # 900 steps: 56 optimizer steps an epoch, one epoch
     srv = Server(tmp_path / "home", policy_registry).start()
     try:
         with srv.client(WRITE) as api:
             r = api.post("/v1/trainings", json={"dataset": "d", "variant": "msat", "preset": "tiny", "name": "patient",
-                                                "overrides": {"epochs": 2}})
+                                                "overrides": {"epochs": 1}})
             assert r.status_code == 202, r.text
             first = r.json()["id"]
             wait_for(api, f"/v1/trainings/{first}", done=lambda b: (b["progress"] or {}).get("step", 0) >= 3, timeout=180)

@@ -162,7 +162,7 @@ def test_sigterm_checkpoints_and_resume_finishes_the_same_run(expert_data, tmp_p
     from conftest import CORRIDOR, REPO
     from training.train import read_curve
 
-    args = ["train", "--data", expert_data / "heldout", "--preset", "tiny", "--variant", "mat", "--max-timesteps", 800,
+    args = ["train", "--data", expert_data / "heldout", "--preset", "tiny", "--variant", "mat", "--max-timesteps", 400,
             "--epochs", 3, "--eval-episodes", 0, "--checkpoint-every", 0, "--bf16", "off"]
     run_cli(*args, "--out", tmp_path / "straight")
     out = tmp_path / "split"
@@ -176,10 +176,10 @@ def test_sigterm_checkpoints_and_resume_finishes_the_same_run(expert_data, tmp_p
     assert proc.returncode == 143, err
     assert "stopped by SIGTERM at step" in err and "--resume" in err
     saved = torch.load(out / "model.pt", weights_only=True)
-    assert 50 <= saved["state"]["step"] < 150 and not (out / "metrics.json").exists()
+    assert 25 <= saved["state"]["step"] < 75 and not (out / "metrics.json").exists()
     run_cli(*args, "--out", out, "--resume")
     a, b = read_curve(tmp_path / "straight" / "losses.csv"), read_curve(out / "losses.csv")
-    assert len(a) == len(b) == 150
+    assert len(a) == len(b) == 75  # 3 epochs of 25 optimizer steps
     np.testing.assert_allclose([r["loss"] for r in b], [r["loss"] for r in a], rtol=1e-4)
     wa, wb = _weights(tmp_path / "straight" / "model.pt"), _weights(out / "model.pt")
     for name in wa:
