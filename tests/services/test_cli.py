@@ -70,6 +70,8 @@ def test_every_command_answers_help_with_each_of_its_flags(path):
     assert " ".join(("Usage: corridor", *path)) in proc.stdout, proc.stdout
     missing = sorted(flag for flag in flags(command) if flag not in proc.stdout)
     assert not missing, f"`corridor {' '.join(path)} --help` does not show {missing}"
+    # every bool of the CLI is a flag: none is shown as taking a value (Typer 0.29 writes "--help <bool>")
+    assert "<bool>" not in proc.stdout, proc.stdout
 
 
 def test_the_walk_finds_every_command_group_and_leaf():
