@@ -22,6 +22,7 @@ import dataclasses
 import logging
 import os
 import re
+import socket
 import threading
 import time
 from pathlib import Path
@@ -119,7 +120,18 @@ def roll_out(
     """Run a rollout job to completion (or cancellation). Returns the committed totals (with a
     ``continues`` config, those of the whole dataset: what it had, and what this run added)."""
     spec = policy_spec(config, registry)
-    stop = stop or threading.Event()
+    # Ray is joined before anything is written: a cluster that is not there leaves no empty dataset behind
+    started = config.workers > 0 and ensure_ray(config.address)
+    try:
+        return _roll_out(config, spec, on_progress, stop or threading.Event())
+    finally:
+        if started:
+            import ray
+
+            ray.shutdown()
+
+
+def _roll_out(config: RolloutConfig, spec: PolicySpec, on_progress, stop: threading.Event) -> RolloutProgress:
     progress = RolloutProgress(target_steps=config.steps)
     first_incarnation = 0
     if config.continues:
@@ -181,6 +193,20 @@ def _run_in_process(config, spec, progress, commit, on_progress, stop, remaining
 
 
 LOOPBACK_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+RAY_CONNECT_TIMEOUT_S = 5.0  # a head that does not accept a TCP connection in this long is not there
+
+
+def check_ray_address(address: str) -> None:
+    """ConnectionError naming ``address`` when nothing answers at its host and port: Ray itself
+    retries an unreachable head for minutes before it gives up. 'auto' and 'local' are Ray's to find."""
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]") or "127.0.0.1", int(port)), timeout=RAY_CONNECT_TIMEOUT_S).close()
+    except OSError as exc:
+        raise ConnectionError(f"Ray address {address!r}: nothing answers at {host}:{port} ({exc.strerror or exc}); "
+                              "give the address of a running head (`ray start --head` prints it)") from None
 
 
 def ensure_ray(address: str | None = None) -> bool:
@@ -200,6 +226,7 @@ def ensure_ray(address: str | None = None) -> bool:
     if ray.is_initialized():
         return False
     if address:
+        check_ray_address(address)
         ray.init(address=address, logging_level=logging.WARNING)
         return True
     saved_env, saved_flag = os.environ.get(LOOPBACK_ENV), ray_constants.ENABLE_RAY_CLUSTER
@@ -244,7 +271,6 @@ class _WorkerState:
 def _run_on_ray(config, spec, dataset, progress, commit, on_progress, stop, remaining, first_incarnation) -> None:
     import ray
 
-    started = ensure_ray(config.address)
     cpus = ray.cluster_resources().get("CPU", 1)
     RemoteWorker = ray.remote(num_cpus=min(1.0, cpus / config.workers), max_restarts=0)(RolloutWorker)
     spec_ref = ray.put(spec)  # the policy weights travel once per node, not once per actor
@@ -341,5 +367,3 @@ def _run_on_ray(config, spec, dataset, progress, commit, on_progress, stop, rema
                 ray.kill(st.actor)
             # the killed actors' open shards were never committed: leave no temporary file behind
             remove_temporaries(config.out, st.slots)
-        if started:
-            ray.shutdown()

@@ -43,7 +43,7 @@ def experiment_data(
         result = roll_out(config, registry=reg)
         with TrajectoryDataset.open(out) as ds:
             digest = ds.manifest.sha256()
-    except (ValueError, KeyError) as exc:
+    except (ValueError, KeyError, ConnectionError) as exc:  # ConnectionError: --address is no running cluster
         fail(message(exc), 2)
     except DatasetError as exc:
         fail(str(exc))
@@ -106,7 +106,7 @@ def experiment_run(
                                 address=address, threads=threads, gpus_per_run=gpus_per_run)
         outcome = run_experiment(config, on_event=lambda msg: typer.echo(msg))
         write_index(results, experiments(recipes or RECIPES))
-    except (ValueError, KeyError) as exc:
+    except (ValueError, KeyError, ConnectionError) as exc:  # ConnectionError: --address is no running cluster
         fail(message(exc), 2)
     except DatasetError as exc:
         fail(str(exc))

@@ -66,8 +66,10 @@ def rollout(
     previous = signal.signal(signal.SIGINT, lambda *_: stop.set())  # first Ctrl-C: stop cleanly
     try:
         result = roll_out(config, on_progress, stop, registry=reg)
-    except DatasetError as exc:
-        fail(str(exc))
+    except (DatasetError, OSError) as exc:  # --out already a dataset (or not creatable), --address no cluster, a policy file gone
+        fail(str(exc), 2)
+    except ValueError as exc:  # the policy's file differs from its card
+        fail(message(exc), 2)
     finally:
         signal.signal(signal.SIGINT, previous)
         bar.close()

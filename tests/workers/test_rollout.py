@@ -64,7 +64,7 @@ def test_bad_rollout_arguments(tmp_path):
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
     run_cli("rollout", "--workers", 0, "--steps", 30, "--out", tmp_path / "once")
     proc = run_cli("rollout", "--workers", 0, "--steps", 30, "--out", tmp_path / "once", check=False)
-    assert proc.returncode == 1 and "a dataset already exists" in proc.stderr
+    assert proc.returncode == 2 and "a dataset already exists" in proc.stderr  # a bad --out, as every bad input
 
 
 def _claim_and_hold(directory, cpus, claimed, all_claimed) -> None:
