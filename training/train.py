@@ -183,10 +183,11 @@ def train(
     ``checkpoint_every`` is in seconds of wall time (0: only at epoch ends and on stopping). A config
     with ``groups = "auto"`` gets the dataset's grouping (``training.action_structure``): the
     checkpoint and ``metrics.json`` record the groups it trained with."""
-    config = resolve_groups(config, dataset)
     out = Path(out)
-    ckpt_path = out / CHECKPOINT
+    ckpt_path = check_run_directory(out, resume)
     device = resolve_device(config.device)
+    config = resolve_groups(config, dataset)
+    saved = _saved_checkpoint(ckpt_path, config, device) if resume else None  # before the sampler reads the data
     precision = resolve_precision(config.bf16, device)
     machine = machine_info(device, precision)
     log.info("precision %s: %s (%s, %d threads)", precision.name, precision.reason, machine["cpu"], machine["threads"])
@@ -199,11 +200,9 @@ def train(
     # process computed, so cpu_s / threads per step is what a step costs on this machine
     state = {"step": 0, "tokens": 0, "epoch": 0, "wall_s": 0.0, "cpu_s": 0.0}
     curve: list[tuple[int, float, float, float]] = []
-    if resume:
-        state, curve = _restore(ckpt_path, config, model, optimizer, sampler, device)
+    if saved is not None:
+        state, curve = _restore(saved, config, model, optimizer, sampler)
         log.info("resumed %s at step %d", ckpt_path, state["step"])
-    elif ckpt_path.exists():
-        raise FileExistsError(f"{ckpt_path} already exists; pass --resume to continue it or choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     summary = dataset.summary()
     (out / "data.json").write_text(json.dumps({"dataset": dataset.directory.name, "episodes": summary["episodes"], "steps": summary["steps"],
@@ -294,15 +293,30 @@ def train(
     return metrics
 
 
-def _restore(ckpt_path: Path, config: TrainConfig, model, optimizer, sampler: ContextWindowSampler, device) -> tuple[dict, list]:
-    if not ckpt_path.is_file():
+def check_run_directory(out: Path, resume: bool) -> Path:
+    """The checkpoint path of a run in ``out``, once it is known that the run can start there: with
+    ``resume`` the checkpoint must be there, without it must not. Cheap, so the CLI asks it before it
+    reads (and checksums) any data."""
+    ckpt_path = Path(out) / CHECKPOINT
+    if resume and not ckpt_path.is_file():
         raise FileNotFoundError(f"--resume given but {ckpt_path} does not exist")
+    if not resume and ckpt_path.exists():
+        raise FileExistsError(f"{ckpt_path} already exists; pass --resume to continue it or choose another --out")
+    return ckpt_path
+
+
+def _saved_checkpoint(ckpt_path: Path, config: TrainConfig, device) -> dict:
+    """The checkpoint to resume, refused (naming what differs) if it was trained with another config."""
     saved = torch.load(ckpt_path, map_location=device, weights_only=True)
     saved_config = config_from_json(json.loads(saved["config"]))
     if saved_config != config:
         saved_json, asked_json = config_to_json(saved_config), config_to_json(config)
         diff = {k: (v, asked_json.get(k)) for k, v in saved_json.items() if asked_json.get(k) != v}
         raise ValueError(f"--resume with a different config than {ckpt_path} was trained with: {diff} (saved, requested)")
+    return saved
+
+
+def _restore(saved: dict, config: TrainConfig, model, optimizer, sampler: ContextWindowSampler) -> tuple[dict, list]:
     model.load_state_dict(saved["model"])
     optimizer.load_state_dict(saved["optimizer"])
     state = {"wall_s": 0.0, "cpu_s": None, **saved["state"]}  # cpu_s: None for a checkpoint older than it (unknown)

@@ -58,7 +58,7 @@ def train_dt(
     from datasets import DatasetError, TrajectoryDataset
     from training.config import format_groups, preset_config
     from training.dt_player import resolve_target_rtg
-    from training.train import train
+    from training.train import check_run_directory, resolve_device, train
 
     overrides = dict(groups=groups, n_layer=n_layer, n_head=n_head, d_model=d_model, context_len=context_len, max_timestep=max_timestep,
                      embd_pdrop=embd_pdrop, resid_pdrop=resid_pdrop, attn_pdrop=attn_pdrop, batch_size=batch_size,
@@ -69,6 +69,8 @@ def train_dt(
         if betas is not None:
             overrides["betas"] = _betas(betas)
         config = preset_config(preset, variant=variant, pe=pe, seed=seed, **overrides)
+        check_run_directory(out, resume)  # the output and the device first: checking the data's checksums takes long
+        resolve_device(config.device)
         with TrajectoryDataset.open(data, verify_checksums=verify_checksums) as dataset:
             auto_target, _ = resolve_target_rtg("auto", float(dataset.episode_returns.max()))
             evaluate_epoch = _epoch_evaluator(eval_episodes, eval_envs, auto_target, seed) if eval_episodes else None
