@@ -15,7 +15,8 @@ from pathlib import Path
 
 from datasets.names import NAME_RE, check_name
 from services.errors import Invalid, NotFound, Unreadable, relative_to_home
-from services.policy_factory import APPO, DT, RANDOM, PolicySource, appo_source, dt_source, random_source
+from services.policy_factory import (APPO, DT, RANDOM, PolicySource, appo_source, dt_source, random_source,
+                                     refuse_unconditioned_target)
 
 MODEL_CARD = "card.json"
 RANDOM_MODEL = {"name": RANDOM, "kind": RANDOM, "card": {"description": "uniform random sub-actions (the floor)"}}
@@ -207,10 +208,7 @@ class Catalog:
     def source(self, name: str, *, seed: int = 0, greedy: bool = False, target_rtg: float | str | None = "auto") -> tuple[PolicySource, dict]:
         """A picklable policy description for playing model ``name``, and facts to record with the result."""
         kind = self.model(name)["kind"]  # NotFound naming the models
-        if kind != DT and target_rtg not in ("auto", None):  # it would be ignored: only a Decision Transformer is conditioned
-            what = "the uniform-random policy" if kind == RANDOM else "an exported APPO policy"
-            raise Invalid(f"target_rtg applies to Decision Transformers only, and {name!r} is {what} (leave target_rtg out, or 'auto')",
-                          field="target_rtg")
+        refuse_unconditioned_target(name, kind, target_rtg)
         if kind == RANDOM:
             return random_source(seed, greedy)
         if kind == APPO:

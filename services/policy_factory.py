@@ -15,6 +15,8 @@ import dataclasses
 import json
 from pathlib import Path
 
+from services.errors import Invalid
+
 DT, APPO, RANDOM = "decision-transformer", "appo", "random"  # the one name of each kind: sources, catalog, results
 KINDS = (RANDOM, APPO, DT)
 
@@ -51,6 +53,15 @@ def _registry(root: str | Path | None):
     from workers.policy_registry import PolicyRegistry
 
     return PolicyRegistry(Path(root) if root else None)
+
+
+def refuse_unconditioned_target(name: str, kind: str, target_rtg: float | str | None) -> None:
+    """A number for the target return would be ignored by any model but a Decision Transformer (the
+    only one conditioned on it): refused, for the CLI and the server alike."""
+    if kind != DT and target_rtg not in ("auto", None):
+        what = "the uniform-random policy" if kind == RANDOM else "an exported APPO policy"
+        raise Invalid(f"target_rtg applies to Decision Transformers only, and {name!r} is {what} (leave target_rtg out, or 'auto')",
+                      field="target_rtg")
 
 
 def random_source(seed: int = 0, greedy: bool = False) -> tuple[PolicySource, dict]:
@@ -91,6 +102,7 @@ def read_run(run_dir: Path) -> tuple[dict, object]:
 def resolve(model: str, *, seed: int, greedy: bool, target_rtg: float | str | None, registry: Path | None) -> tuple[PolicySource, dict]:
     """For the CLI: 'random', a training run directory (or its model.pt), or an exported policy name."""
     if model == RANDOM:
+        refuse_unconditioned_target(model, RANDOM, target_rtg)
         return random_source(seed, greedy)
     run_dir = Path(model)
     if run_dir.name == "model.pt" and run_dir.is_file():  # the checkpoint itself, as a user may pass it
@@ -99,4 +111,6 @@ def resolve(model: str, *, seed: int, greedy: bool, target_rtg: float | str | No
         data, cfg = read_run(run_dir)
         return dt_source(run_dir, data, name=run_dir.name, variant=cfg.model.variant, pe=cfg.model.pe, seed=seed,
                          greedy=greedy, target_rtg=target_rtg)
-    return appo_source(model, registry, seed, greedy)
+    source = appo_source(model, registry, seed, greedy)  # KeyError naming the policies, before a target is judged
+    refuse_unconditioned_target(model, APPO, target_rtg)
+    return source

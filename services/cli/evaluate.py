@@ -37,6 +37,8 @@ def eval_cmd(
 
     if not 0 <= record <= episodes:
         fail(f"--record must be between 0 and the {episodes} episodes, got {record}", 2)
+    if out is not None and (out.is_dir() or not out.parent.is_dir()):  # found out before the episodes are played, not after
+        fail(f"--out {out}: {'a directory' if out.is_dir() else 'its directory does not exist'}; give a file in an existing directory", 2)
     try:
         source, extra = resolve(model, seed=seed, greedy=greedy, target_rtg=target_rtg, registry=registry)
         from workers.evaluation import evaluate_parallel  # lazy: torch and ViZDoom, once the model is known
