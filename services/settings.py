@@ -8,6 +8,7 @@ without the server's settings).
 
 from __future__ import annotations
 
+import re
 import secrets
 from pathlib import Path
 from typing import Literal
@@ -18,6 +19,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from services import limits
 
 Scope = Literal["read", "write"]
+SECRET_SETTINGS = frozenset({"tokens"})  # never echoed in an error
 
 
 class Settings(BaseSettings):
@@ -93,7 +95,7 @@ class Settings(BaseSettings):
     def database_path(self) -> Path:
         url = self.database_url or f"sqlite:///{self.home / 'corridor.db'}"
         if not url.startswith("sqlite:///"):
-            raise ValueError(f"database_url {url!r}: only sqlite:///PATH is supported")
+            raise ValueError(f"CORRIDOR_DATABASE_URL {url!r}: only sqlite:///PATH is supported")
         return Path(url[len("sqlite:///"):])
 
     def with_generated_token(self) -> tuple["Settings", str | None]:
@@ -102,3 +104,33 @@ class Settings(BaseSettings):
             return self, None
         token = secrets.token_urlsafe(24)
         return self.model_copy(update={"tokens": {token: "write"}}), token
+
+
+def load_settings(**overrides) -> Settings:
+    """``Settings`` from the environment and ``overrides`` (a command's flags). A bad one is a
+    ValueError in one line naming it as it was set (``--port`` or ``CORRIDOR_PORT``), what is wrong
+    and the value given (never a token)."""
+    from pydantic import ValidationError
+    from pydantic_settings import SettingsError
+
+    def name(field: str) -> str:
+        return f"--{field.replace('_', '-')}" if field in overrides else f"CORRIDOR_{field.upper()}"
+
+    try:
+        return Settings(**overrides)
+    except ValidationError as exc:
+        problems = []
+        for error in exc.errors():
+            field = str(error["loc"][0]) if error["loc"] else ""
+            what = error["msg"].removeprefix("Value error, ")  # a validator's own words
+            if not field:  # a check across settings: its message names them
+                problems.append(what)
+                continue
+            given = "" if field in SECRET_SETTINGS else f" (got {error['input']!r})"
+            problems.append(f"{name(field)}: {what}{given}")
+        raise ValueError("bad settings: " + "; ".join(problems)) from None
+    except SettingsError as exc:  # a variable holding JSON (CORRIDOR_TOKENS) that is not JSON
+        found = re.search(r'field "(\w+)"', str(exc))
+        field = found.group(1) if found else ""
+        example = """ (e.g. '{"<token of 16+ characters>": "write"}')""" if field == "tokens" else ""
+        raise ValueError(f"bad settings: {name(field) if field else 'a CORRIDOR_ variable'} is not valid JSON{example}") from None

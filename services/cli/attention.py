@@ -28,9 +28,9 @@ def _decision_transformer(model: str, home: Optional[Path], registry: Optional[P
             name = facts.get("model", path.name)
         else:
             from services.catalog import Catalog
-            from services.settings import Settings
+            from services.settings import load_settings
 
-            source, facts = Catalog(home if home is not None else Settings().home, registry).source(model, target_rtg=target_rtg)
+            source, facts = Catalog(home if home is not None else load_settings().home, registry).source(model, target_rtg=target_rtg)
             name = model
     except (KeyError, ValueError, FileNotFoundError) as exc:
         fail(message(exc) + " (a model is a training run directory, its model.pt, or a model name in CORRIDOR_HOME)", 2)

@@ -21,10 +21,10 @@ def models_import(
     """Register a run trained with `corridor train` as a server model (copies its weights)."""
     # lazy
     from services.catalog import Catalog
-    from services.settings import Settings
+    from services.settings import load_settings
 
-    catalog = Catalog(home if home is not None else Settings().home)
     try:
+        catalog = Catalog(home if home is not None else load_settings().home)
         cfg = catalog.import_run(run, name)
     except ValueError as exc:
         fail(str(exc), 2)

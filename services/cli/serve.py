@@ -21,18 +21,17 @@ def serve(
     """Start the REST API (uvicorn, one worker): jobs, schedules, inference sessions."""
     # lazy
     import uvicorn
-    from pydantic import ValidationError
 
     # lazy
     from services.api import create_app
-    from services.settings import Settings
+    from services.settings import load_settings
 
     overrides = {k: v for k, v in dict(host=host, port=port, home=home, ray_address=ray_address).items() if v is not None}
     try:
-        settings = Settings(**overrides)
+        settings = load_settings(**overrides)
         settings.database_path()
-    except (ValidationError, ValueError) as exc:
-        fail(f"bad settings: {exc}", 2)
+    except ValueError as exc:
+        fail(str(exc), 2)
     settings, token = settings.with_generated_token()
     if token:
         typer.echo(f"no CORRIDOR_TOKENS set: generated a write token for this run:\n  export CORRIDOR_TOKEN={token}", err=True)
