@@ -9,6 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from services.cli.options import EvalSeed, Registry, fail
+from services.errors import message
 
 app = typer.Typer(help="Train the APPO expert with Sample Factory.", no_args_is_help=True)
 policies_app = typer.Typer()
@@ -92,7 +93,11 @@ def policies(registry: Registry = None) -> None:
         fail(f"{reg.root}: no such policy registry (a folder of exported policies, each with its card.json)", 2)
     if not reg.names():
         typer.echo(f"no exported policies in {reg.root}", err=True)
-    for card in reg.cards():
+    try:
+        cards = reg.cards()
+    except ValueError as exc:  # a card that is not JSON, or lacks a field: named, not a traceback
+        fail(message(exc), 2)
+    for card in cards:
         ev = card["evaluation"]
         typer.echo(f"{card['name']:24s} {card['frames_trained']:>12,} frames   return {ev['return_mean']:6.2f} ± {ev['return_std']:5.2f} "
                    f"({ev['episodes']} episodes)")

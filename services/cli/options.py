@@ -59,7 +59,7 @@ TargetRtg = Annotated[str, typer.Option(callback=_target_rtg, help="initial retu
 
 # training
 Preset = Annotated[PresetName, typer.Option(help="hyperparameter preset (README: Decision Transformers)")]
-CheckpointEvery = Annotated[float, typer.Option(help="seconds of wall time between training checkpoints (0: epoch ends only)")]
+CheckpointEvery = Annotated[float, typer.Option(min=0, help="seconds of wall time between training checkpoints (0: epoch ends only)")]
 
 
 def fail(message: str, code: int = 1) -> None:

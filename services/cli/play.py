@@ -31,6 +31,7 @@ def play(
     """Play episodes here against a server: the environment runs locally, actions come from a session."""
     # lazy
     import httpx
+    from websockets.exceptions import ConnectionClosed
 
     # lazy
     from workers.env import DeadlyCorridorEnv
@@ -49,30 +50,34 @@ def play(
                 fail(f"no ready server at {url} (start one with `corridor serve`)")
             time.sleep(0.5)
         env = DeadlyCorridorEnv()
-        for k in range(episodes):
-            r = client.post("/v1/sessions", json={"model": model, "target_rtg": "auto" if target_rtg == "auto" else float(target_rtg)})
-            if r.status_code != 201:
-                fail(f"{r.status_code}: {r.text[:500]}")
-            sid = r.json()["id"]
-            obs, _ = env.reset(seed=seed + k)
-            total, steps, done, info = 0.0, 0, False, {}
-            t0 = time.perf_counter()
-            with _stepper(client, url, sid, headers, stream) as step:
-                reward = 0.0
-                while not done:
-                    status, body = step(obs, reward)
-                    if status != 200:
-                        client.delete(f"/v1/sessions/{sid}")
-                        fail(f"step {steps}: {status}: {str(body)[:500]}")
-                    obs, reward, term, trunc, info = env.step(body["sub_actions"])
-                    total += reward
-                    steps += 1
-                    done = term or trunc
-            client.delete(f"/v1/sessions/{sid}")
-            ms = (time.perf_counter() - t0) * 1000 / steps
-            typer.echo(f"episode {k} (seed {seed + k}): return {total:.2f}, {steps} steps, {info.get('outcome', '?')}, "
-                       f"{ms:.1f} ms per step (server + env)")
-        env.close()
+        try:
+            for k in range(episodes):
+                r = client.post("/v1/sessions", json={"model": model, "target_rtg": "auto" if target_rtg == "auto" else float(target_rtg)})
+                if r.status_code != 201:
+                    fail(f"{r.status_code}: {r.text[:500]}")
+                sid = r.json()["id"]
+                obs, _ = env.reset(seed=seed + k)
+                total, steps, done, info = 0.0, 0, False, {}
+                t0 = time.perf_counter()
+                with _stepper(client, url, sid, headers, stream) as step:
+                    reward = 0.0
+                    while not done:
+                        status, body = step(obs, reward)
+                        if status != 200:
+                            client.delete(f"/v1/sessions/{sid}")
+                            fail(f"step {steps}: {status}: {str(body)[:500]}")
+                        obs, reward, term, trunc, info = env.step(body["sub_actions"])
+                        total += reward
+                        steps += 1
+                        done = term or trunc
+                client.delete(f"/v1/sessions/{sid}")
+                ms = (time.perf_counter() - t0) * 1000 / steps
+                typer.echo(f"episode {k} (seed {seed + k}): return {total:.2f}, {steps} steps, {info.get('outcome', '?')}, "
+                           f"{ms:.1f} ms per step (server + env)")
+        except (httpx.HTTPError, ConnectionClosed, OSError) as exc:  # the server went away, or did not answer in 60 s
+            fail(f"lost the server at {url} in episode {k}: {type(exc).__name__}: {exc}")
+        finally:
+            env.close()
 
 
 @contextlib.contextmanager
