@@ -1,9 +1,11 @@
 """The command line as a user meets it: ``--help`` on every command (found by walking the real
 Typer app, so a new command is covered without an edit here), and every flag the README's
-"Command line" block documents is accepted by the command it is written under."""
+"Command line" block documents is accepted by the command it is written under. A bad input is one
+line, exit code 2, and found before any work starts."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 
@@ -96,3 +98,65 @@ def test_policies_names_a_registry_that_is_not_there(tmp_path):
     proc = run_cli("policies", "--registry", tmp_path / "nope", check=False)
     assert proc.returncode == 2 and f"{tmp_path / 'nope'}: no such policy registry" in proc.stderr, proc.stderr
 
+
+
+def one_line_refusal(proc, *expected: str) -> None:
+    """Exit code 2, no traceback, and each expected phrase in what it printed."""
+    text = " ".join(proc.stderr.replace("│", " ").split())
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, (proc.returncode, proc.stderr[-3000:])
+    for phrase in expected:
+        assert phrase in text, (phrase, text)
+
+
+def test_a_rollout_to_no_cluster_is_refused_at_once_and_writes_nothing(tmp_path):
+    from harness import free_port
+
+    out = tmp_path / "d"
+    address = f"127.0.0.1:{free_port()}"  # nothing listens there: Ray alone would retry for minutes
+    proc = run_cli("rollout", "--steps", 50, "--workers", 1, "--address", address, "--out", out, check=False, timeout=60)
+    one_line_refusal(proc, f"Ray address '{address}': nothing answers")
+    assert not out.exists()  # no empty dataset left to refuse the next try
+
+
+def test_a_training_into_a_finished_run_is_refused_before_its_data_is_read(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "model.pt").write_bytes(b"a run's checkpoint")
+    # the data does not exist: the refusal names the run, so it came before the data was opened
+    one_line_refusal(run_cli("train", "--data", tmp_path / "nowhere", "--out", run, "--preset", "tiny", check=False),
+                     f"{run / 'model.pt'} already exists; pass --resume")
+    one_line_refusal(run_cli("train", "--data", tmp_path / "nowhere", "--out", tmp_path / "new", "--preset", "tiny", "--resume",
+                             check=False), "--resume given but")
+    one_line_refusal(run_cli("train", "--data", tmp_path / "nowhere", "--out", tmp_path / "new", "--checkpoint-every", "-1",
+                             check=False), "--checkpoint-every")
+
+
+def test_eval_refuses_a_target_for_an_unconditioned_model_and_an_output_it_cannot_write(tmp_path, policy_registry):
+    one_line_refusal(run_cli("eval", "--model", "random", "--episodes", 1, "--target-rtg", "5", check=False),
+                     "target_rtg applies to Decision Transformers only", "'random' is the uniform-random policy")
+    one_line_refusal(run_cli("eval", "--model", "tiny-expert", "--registry", policy_registry, "--episodes", 1, "--target-rtg", "5",
+                             check=False), "'tiny-expert' is an exported APPO policy")
+    proc = run_cli("eval", "--model", "random", "--episodes", 1, "--out", tmp_path / "no" / "r.json", check=False)
+    one_line_refusal(proc, f"--out {tmp_path / 'no' / 'r.json'}: its directory does not exist")
+    assert proc.stdout == ""  # refused before any episode was played
+
+
+def test_bad_server_settings_are_one_line_naming_the_variable_and_never_the_tokens(tmp_path):
+    env = {**os.environ, "CORRIDOR_HOME": str(tmp_path)}
+    one_line_refusal(run_cli("serve", check=False, env={**env, "CORRIDOR_PORT": "70000"}),
+                     "bad settings: CORRIDOR_PORT: Input should be less than or equal to 65535 (got '70000')")
+    one_line_refusal(run_cli("serve", "--port", 70000, check=False, env=env), "bad settings: --port:")
+    secret = "a-secret-token-of-30-characters"
+    for tokens, expected in ((secret, "CORRIDOR_TOKENS is not valid JSON"),
+                             (json.dumps({secret: "admin"}), "CORRIDOR_TOKENS: Input should be 'read' or 'write'")):
+        for args in (("serve",), ("models", "import", tmp_path, "--name", "x")):
+            proc = run_cli(*args, check=False, env={**env, "CORRIDOR_TOKENS": tokens})
+            one_line_refusal(proc, expected)
+            assert secret not in proc.stderr + proc.stdout
+
+
+def test_policies_names_a_malformed_card(tmp_path):
+    (tmp_path / "reg" / "broken").mkdir(parents=True)
+    (tmp_path / "reg" / "broken" / "card.json").write_text("{not json")
+    one_line_refusal(run_cli("policies", "--registry", tmp_path / "reg", check=False),
+                     f"{tmp_path / 'reg' / 'broken' / 'card.json'}: unreadable policy card")
