@@ -56,8 +56,8 @@ def test_health_auth_and_scopes(server):
 
 
 def test_a_job_and_a_schedule_belong_to_the_token_that_submitted_them(server):
-    """Another write token may see them but neither cancel, continue nor delete them (403 naming why); the owner
-    may. A job that has ended is not cancelled again: 409 saying how it ended."""
+    """Another write token may see them but neither cancel, continue nor delete them (403 naming why; its
+    dashboard offers no such control); the owner may. A job that has ended is not cancelled again: 409 saying how it ended."""
     with server.client() as mine, server.client(OTHER_WRITE) as theirs:
         r = mine.post("/v1/rollouts", json={"dataset": "owned", "policy": "random", "steps": 200_000, "workers": 0,
                                             "envs_per_worker": 1, "shard_steps": 64})
@@ -66,6 +66,11 @@ def test_a_job_and_a_schedule_belong_to_the_token_that_submitted_them(server):
         sched = mine.post("/v1/schedules", json={"model": "random", "cron": "0 3 * * *", "episodes": 2}).json()["id"]
         try:
             assert theirs.get(f"/v1/rollouts/{job}").status_code == 200  # visible to every token
+            # the dashboard offers each token only the controls the API takes from it
+            cancel, delete = f'data-cancel="/v1/rollouts/{job}"', f'data-delete="/v1/schedules/{sched}"'
+            assert cancel in mine.get("/ui/fragments/jobs").text and delete in mine.get("/ui/fragments/schedules").text
+            assert job in theirs.get("/ui/fragments/jobs").text and cancel not in theirs.get("/ui/fragments/jobs").text
+            assert sched in theirs.get("/ui/fragments/schedules").text and delete not in theirs.get("/ui/fragments/schedules").text
             refused = theirs.delete(f"/v1/rollouts/{job}")
             assert refused.status_code == 403, refused.text
             assert refused.json()["detail"] == f"rollout job {job} was submitted with another token; only that token may cancel it"

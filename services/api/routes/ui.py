@@ -5,7 +5,8 @@ JavaScript (``static/app.js``) that send the bearer token as a header: no CDN, n
 charting library; a page is a few KB. The page asks for a token once and keeps it in
 ``sessionStorage``; it never goes in a URL (media are fetched with the header, as blobs). The
 fragments need the read scope; controls that change anything (cancel, submit, delete) are
-rendered only for a write token, and the API checks the scope again when they are used. Where the
+rendered only for a write token, those of one job or schedule (cancel, continue, delete) only for
+the token that submitted it, and the API checks both again when they are used. Where the
 server knows the options (models, policies, datasets, variants, PE modes, presets) a form offers
 them as choices.
 """
@@ -14,7 +15,7 @@ import datetime
 import functools
 import time
 from pathlib import Path as FilePath
-from typing import Annotated
+from typing import Annotated, NamedTuple
 
 from fastapi import APIRouter, Depends, Path
 from fastapi.responses import FileResponse, HTMLResponse
@@ -22,7 +23,7 @@ from jinja2 import Environment, FileSystemLoader, select_autoescape
 
 from datasets.names import NAME_PATTERN
 from services.api import charts
-from services.api.deps import CatalogDep, JobId, SchedulerDep, SettingsDep, StoreDep, read_scope, reading
+from services.api.deps import CatalogDep, JobId, SchedulerDep, SettingsDep, StoreDep, calling_token, read_scope, reading
 from services.api.schemas import RolloutRequest
 from services.errors import NotFound
 from services.policy_factory import DT, RANDOM
@@ -33,6 +34,28 @@ from workers.policy_knobs import INFERENCE_MODES
 HERE = FilePath(__file__).resolve().parents[1]
 TEMPLATES = Environment(loader=FileSystemLoader(HERE / "templates"), autoescape=select_autoescape(["html"]))
 Scope = Annotated[str, Depends(read_scope)]
+
+
+class Viewer(NamedTuple):
+    """Who is looking: the token's scope and id, so a page offers only the controls the API would take."""
+
+    scope: str
+    token: str
+
+    @property
+    def can_write(self) -> bool:
+        return self.scope == "write"
+
+    def may_change(self, owner: str | None) -> bool:
+        """Cancel, continue or delete a job or schedule: its submitter's token only (``deps.check_owner``)."""
+        return self.can_write and owner in (None, self.token)
+
+
+async def _viewer(scope: Scope, token: Annotated[str, Depends(calling_token)]) -> Viewer:
+    return Viewer(scope, token)
+
+
+ViewerDep = Annotated[Viewer, Depends(_viewer)]
 
 router = APIRouter(include_in_schema=False)
 
@@ -125,7 +148,7 @@ def evaluations_fragment(scope: Scope, store: StoreDep, catalog: CatalogDep) -> 
 
 
 @router.get("/ui/fragments/evaluations/{job_id}")
-def evaluation_fragment(job_id: JobId, scope: Scope, store: StoreDep) -> HTMLResponse:
+def evaluation_fragment(job_id: JobId, viewer: ViewerDep, store: StoreDep) -> HTMLResponse:
     job = store.job(job_id, "evaluation")
     if job is None:
         raise NotFound("no evaluation job with that id")
@@ -133,7 +156,7 @@ def evaluation_fragment(job_id: JobId, scope: Scope, store: StoreDep) -> HTMLRes
     result = job["result"] or {}
     histogram = charts.histogram(result.get("returns", []), "per-episode returns", "return") if result else ""
     return _page("evaluation.html", e=e, histogram=histogram, replays=range(len(result.get("recordings") or [])),
-                 can_write=scope == "write")
+                 may_change=viewer.may_change)
 
 
 @router.get("/ui/fragments/datasets")
@@ -166,7 +189,7 @@ def _progress_text(job: dict) -> str:
 
 
 @router.get("/ui/fragments/jobs")
-def jobs_fragment(scope: Scope, store: StoreDep, settings: SettingsDep, catalog: CatalogDep) -> HTMLResponse:
+def jobs_fragment(viewer: ViewerDep, store: StoreDep, settings: SettingsDep, catalog: CatalogDep) -> HTMLResponse:
     from training.train import LOSS_CURVE, read_curve  # lazy: keeps start-up fast
 
     groups, active = [], False
@@ -190,22 +213,25 @@ def jobs_fragment(scope: Scope, store: StoreDep, settings: SettingsDep, catalog:
             active |= j["state"] in ACTIVE
         groups.append((kind, rows))
     bounds = _rollout_bounds()  # the request's own bounds, then the server's settings
-    return _page("jobs.html", groups=groups, can_write=scope == "write", active=active, choices=_choices(catalog),
+    return _page("jobs.html", groups=groups, can_write=viewer.can_write, may_change=viewer.may_change, active=active,
+                 choices=_choices(catalog),
                  max_workers=settings.max_rollout_workers, max_steps=settings.max_rollout_steps,
                  max_envs=min(settings.max_envs_per_request, bounds["envs_per_worker"]["maximum"]),
                  max_seed=bounds["seed"]["maximum"])
 
 
 @router.get("/ui/fragments/schedules")
-def schedules_fragment(scope: Scope, store: StoreDep, scheduler: SchedulerDep, catalog: CatalogDep) -> HTMLResponse:
+def schedules_fragment(viewer: ViewerDep, store: StoreDep, scheduler: SchedulerDep, catalog: CatalogDep) -> HTMLResponse:
     from services.api.routes.schedules import schedule_view
 
     rows = [{**v, "next_text": _when(v["next_run"]), "created_text": _when(v["created"]), "last": v["runs"][0] if v["runs"] else None,
-             "every_text": _every(v["interval_s"]) if v.get("interval_s") else "", "runs_total": store.fire_count(v["id"])}
-            for v in (schedule_view(store, scheduler, s) for s in store.schedules())]
+             "every_text": _every(v["interval_s"]) if v.get("interval_s") else "", "runs_total": store.fire_count(v["id"]),
+             "owner": s["owner"]}
+            for s in store.schedules() for v in (schedule_view(store, scheduler, s),)]
     soon = time.time() + SCHEDULE_POLL_AHEAD_S
     active = any((r["last"] and r["last"]["state"] in ACTIVE) or (r["next_run"] is not None and r["next_run"] <= soon) for r in rows)
-    return _page("schedules.html", schedules=rows, can_write=scope == "write", choices=_choices(catalog), active=active)
+    return _page("schedules.html", schedules=rows, can_write=viewer.can_write, may_change=viewer.may_change,
+                 choices=_choices(catalog), active=active)
 
 
 @router.get("/ui/fragments/attention")

@@ -18,6 +18,8 @@ async function api(url, options = {}) {
 }
 
 function askToken(reason) {
+  clearTimeout(timer);  // no refresh, and no load still on its way, writes the page again
+  shown++;
   form.hidden = false;
   logout.hidden = true;
   document.getElementById("token-reason").textContent = reason || "";
@@ -87,8 +89,36 @@ async function show(refresh = false) {
   if (polls) timer = setTimeout(() => show(true), POLL_MS);  // live progress of running jobs
 }
 
-// Where a control's message goes: after the live part holding it, which a refresh would replace.
-function besideLive(el) { return el.closest("[data-live]") || el; }
+// Where a control's message goes: a form outside the live parts has its own .result; a control inside one
+// (which a refresh replaces) gets one slot after it, so a later answer replaces the earlier one.
+function slotFor(control, key) {
+  const live = control.closest("[data-live]");
+  if (!live) return control.querySelector(".result");
+  let slot = [...main.querySelectorAll(".result[data-for]")].find((el) => el.dataset.for === key);
+  if (!slot) {
+    slot = document.createElement("div");
+    slot.className = "result";
+    slot.setAttribute("role", "status");
+    slot.dataset.for = key;
+    live.after(slot);
+  }
+  return slot;
+}
+
+// A control's request, its button disabled until the answer (a double click sends one); null when the server
+// did not answer, which its slot then says.
+async function send(control, url, options) {
+  const button = control.tagName === "FORM" ? control.querySelector("button") : control;
+  button.disabled = true;
+  try {
+    return await api(url, options);
+  } catch (error) {
+    if (error.message !== "401") slotFor(control, url).innerHTML = `<div class="error-box"><b>the server did not answer</b> <p>${text(String(error))}</p></div>`;
+    return null;
+  } finally {
+    button.disabled = false;
+  }
+}
 
 function hydrate(root) {
   for (const el of root.querySelectorAll("[data-src]")) {  // media with the bearer header, as object URLs
@@ -100,9 +130,11 @@ function hydrate(root) {
   }
   for (const button of root.querySelectorAll("[data-cancel], [data-delete]")) {
     button.onclick = async () => {
-      const r = await api(button.dataset.cancel || button.dataset.delete, { method: "DELETE" });
-      if (!r.ok) { besideLive(button).insertAdjacentHTML("afterend", await errorHtml(r, "refused")); return; }
-      show(true);
+      const url = button.dataset.cancel || button.dataset.delete;
+      const r = await send(button, url, { method: "DELETE" });
+      if (r === null) return;
+      slotFor(button, url).innerHTML = r.ok ? "" : await errorHtml(r, "refused");
+      if (r.ok) show(true);
     };
   }
   for (const f of root.querySelectorAll("form[data-post]")) {
@@ -114,11 +146,10 @@ function hydrate(root) {
         body[k] = f.elements[k].type === "number" ? Number(v) : v;
       }
       // getAttribute: a form's named controls shadow its properties (an input named "dataset" is form.dataset)
-      const r = await api(f.getAttribute("data-post"), { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
-      const message = r.ok ? "submitted" : await errorHtml(r, "not submitted");
-      const live = f.closest("[data-live]");  // a refresh would replace the form's own result span
-      if (live) live.insertAdjacentHTML("afterend", `<div class="result" role="status">${message}</div>`);
-      else f.querySelector(".result").innerHTML = message;
+      const url = f.getAttribute("data-post");
+      const r = await send(f, url, { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+      if (r === null) return;
+      slotFor(f, url).innerHTML = r.ok ? "submitted" : await errorHtml(r, "not submitted");
       if (r.ok) setTimeout(() => show(true), 500);
     };
   }
