@@ -210,12 +210,13 @@ def submit_admitted(jobs: JobManager, store: Store, settings: Settings, kind: st
         return jobs.submit(kind, params, **submit)
 
 
-def submit_named(jobs: JobManager, store: Store, settings: Settings, kind: str, params: dict, field: str, what: str,
-                 taken: Callable[[], bool], owner: str | None = None) -> str:
-    """Check a name, admit and submit under one lock, so two requests cannot take the same name."""
+def submit_named(jobs: JobManager, store: Store, settings: Settings, kind: str, params: dict, field: str | None, what: str,
+                 taken: Callable[[], bool], owner: str | None = None, refusal: str | None = None) -> str:
+    """Check a name, admit and submit under one lock, so two requests cannot take the same name
+    (409: ``refusal``, or '``what`` already exists; choose another name', naming ``field``)."""
     with _submitting:
         if taken():
-            raise Conflict(f"{what} already exists; choose another name", field=field)
+            raise Conflict(refusal or f"{what} already exists; choose another name", field=field)
         return submit_admitted(jobs, store, settings, kind, params, owner=owner)
 
 

@@ -301,6 +301,13 @@ def test_bad_analysis_and_replay_requests_are_4xx_naming_the_problem(server):
         assert r.status_code == 404 and "has no recordings (submit it with record > 0)" in r.text
         r = api.get(f"/v1/evaluations/{server.evaluation['id']}/episodes/2.mp4")
         assert r.status_code == 404 and "recorded episodes 0..1, not 2" in r.text
+        r = api.post("/v1/evaluations", json={"model": "random", "episodes": 1, "record": 1})
+        recorded = wait_for(api, f"/v1/evaluations/{r.json()['id']}")
+        assert api.get(f"/v1/evaluations/{recorded['id']}/episodes/0.mp4").status_code == 200
+        newest = max(server.home.glob("recordings/*"), key=lambda d: d.stat().st_mtime)  # this evaluation's
+        (newest / recorded["result"]["recordings"][0]).unlink()  # gone from the disk: a 404 saying so, not a 500
+        r = api.get(f"/v1/evaluations/{recorded['id']}/episodes/0.mp4")
+        assert r.status_code == 404 and "no longer on the server's disk" in r.text
         assert api.get(f"/v1/analyses/{server.analysis['id']}/files/../../corridor.db").status_code in (404, 422)
         r = api.get(f"/v1/analyses/{server.analysis['id']}/files/..%2F..%2Fcorridor.db")  # reaches the route undecoded
         assert r.status_code == 404 and "has no file" in r.text

@@ -57,4 +57,6 @@ def analysis_file(job_id: JobId, path: Annotated[str, Path(max_length=200)], sto
     if path not in files:  # only names the job listed: never a path built from the request
         raise NotFound(f"analysis {job_id} has no file {path!r}" + ("" if files else " (it has not finished)"))
     target = FilePath(job["params"]["out"]) / files[files.index(path)]
+    if not target.is_file():
+        raise NotFound(f"analysis {job_id}'s file {path!r} is no longer on the server's disk")
     return FileResponse(target, media_type=MEDIA.get(target.suffix, "application/octet-stream"))

@@ -31,6 +31,8 @@ def evaluation_replay(job_id: JobId, k: Annotated[int, Path(ge=0, le=1000)], sto
     if k >= len(names):
         raise NotFound(f"evaluation {job_id} recorded episodes 0..{len(names) - 1}, not {k}")
     path = FilePath(job["params"]["recordings_dir"]) / names[k]
+    if not path.is_file():
+        raise NotFound(f"evaluation {job_id}'s recording of episode {k} is no longer on the server's disk")
     return FileResponse(path, media_type=MEDIA_TYPES.get(path.suffix, "application/octet-stream"))
 
 

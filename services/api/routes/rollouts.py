@@ -2,6 +2,7 @@
 one into its dataset, and list, get and cancel rollouts."""
 
 from fastapi import APIRouter
+from pydantic import ValidationError
 
 from services.api.deps import (CatalogDep, JobId, JobsDep, SettingsDep, StoreDep, WriteCaller, active_names, check_owner, errors,
                                job_routes, job_view, submit_named)
@@ -23,12 +24,16 @@ def rollout_view(job: dict | None) -> dict:
     return view
 
 
+def check_policy(catalog, policy: str) -> None:
+    if policy != RANDOM and policy not in catalog.registry.names():
+        raise Invalid(f"unknown policy {policy!r}; choose one of {', '.join(catalog.registry.names() + [RANDOM])}", field="policy")
+
+
 @router.post("/v1/rollouts", status_code=202, responses=errors(401, 403, 409, 413, 415, 422, 429))
 def create_rollout(req: RolloutRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep, jobs: JobsDep,
                    owner: WriteCaller) -> dict:
     check_rollout(settings, req.steps, req.workers, req.envs_per_worker)
-    if req.policy != RANDOM and req.policy not in catalog.registry.names():
-        raise Invalid(f"unknown policy {req.policy!r}; choose one of {', '.join(catalog.registry.names() + [RANDOM])}", field="policy")
+    check_policy(catalog, req.policy)
     out = catalog.dataset_path(req.dataset, exists=False)
     params = {"request": req.model_dump(), **req.model_dump(), "out": str(out), "ray_address": settings.ray_address,
               "registry": str(catalog.registry.root)}
@@ -37,7 +42,7 @@ def create_rollout(req: RolloutRequest, settings: SettingsDep, catalog: CatalogD
     return rollout_view(store.job(job_id))
 
 
-@router.post("/v1/rollouts/{job_id}/continue", status_code=202, responses=errors(401, 403, 404, 409, 422, 429))
+@router.post("/v1/rollouts/{job_id}/continue", status_code=202, responses=errors(401, 403, 404, 409, 413, 422, 429))
 def continue_rollout(job_id: JobId, settings: SettingsDep, catalog: CatalogDep, store: StoreDep, jobs: JobsDep,
                      owner: WriteCaller) -> dict:
     """Continue an interrupted (or cancelled) rollout into its dataset: every shard it committed is
@@ -50,12 +55,21 @@ def continue_rollout(job_id: JobId, settings: SettingsDep, catalog: CatalogDep, 
         raise Conflict(f"rollout {job_id} is {old['state']}; only an interrupted or cancelled rollout is continued")
     if (job["progress"] or {}).get("continued_by"):
         raise Conflict(f"rollout {job_id} was continued already, by job {job['progress']['continued_by']}")
-    req = RolloutRequest.model_validate(old["request"])
-    check_rollout(settings, req.steps, req.workers, req.envs_per_worker)  # the settings of now
+    try:
+        req = RolloutRequest.model_validate(old["request"])  # the request's checks of now, as the settings' below
+    except ValidationError as exc:
+        raise Conflict(f"rollout {job_id}'s request no longer passes this server's checks: "
+                       + "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())) from None
+    check_rollout(settings, req.steps, req.workers, req.envs_per_worker)
+    try:
+        check_policy(catalog, req.policy)
+    except Invalid as exc:  # the policy was there when the rollout started: the request is fine, the server changed
+        raise Conflict(f"rollout {job_id}'s policy is gone: {exc}") from None
     catalog.dataset_path(req.dataset)  # 404 if it never got a manifest
     params = {**job["params"], "continues": job_id}
-    new_id = submit_named(jobs, store, settings, "rollout", params, "dataset", f"a rollout into dataset {req.dataset!r}",
-                          lambda: req.dataset in active_names(store, "rollout", "dataset"), owner=owner)
+    new_id = submit_named(jobs, store, settings, "rollout", params, None, f"a rollout into dataset {req.dataset!r}",
+                          lambda: req.dataset in active_names(store, "rollout", "dataset"), owner=owner,
+                          refusal=f"dataset {req.dataset!r} has a queued or running rollout; wait for it to end, or cancel it")
     store.update_job(job_id, progress={**(job["progress"] or {}), "continued_by": new_id})
     return rollout_view(store.job(new_id))
 
