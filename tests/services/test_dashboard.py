@@ -324,7 +324,8 @@ def test_bad_analysis_and_replay_requests_are_4xx_naming_the_problem(server):
 
 def test_a_refresh_keeps_the_forms_as_the_user_left_them_and_updates_the_live_parts(browser, server):
     """While a job runs its page refreshes every second. The refresh replaces the tables (the rollout's
-    progress moves) and leaves the forms alone: a half-typed name and a submit's error stay. The
+    progress moves) and leaves the forms alone: a half-typed name, a selection and a submit's error stay,
+    and a dataset that appeared meanwhile is among the choices. The
     dataset-name pattern is one the browser compiles, so it checks it (an unescaped '-' made Chromium
     drop the pattern). The evaluations page refreshes itself too, until its evaluation is done."""
     page = browser.new_page(viewport={"width": 1100, "height": 900})
@@ -356,6 +357,9 @@ def test_a_refresh_keeps_the_forms_as_the_user_left_them_and_updates_the_live_pa
             rollout.locator("button").click()
             rollout.locator(".error-box").wait_for()
             page.fill("form[data-post='/v1/trainings'] input[name=name]", "half-typ")
+            train_on = page.locator("form[data-post='/v1/trainings'] select[name=dataset]")
+            train_on.select_option("walk")
+            shutil.copytree(server.home / "datasets" / "walk", server.home / "datasets" / "walk-copy")  # a new dataset
             before = page.inner_text("table.jobs.rollouts")
             page.wait_for_function("before => document.querySelector('table.jobs.rollouts').innerText !== before", arg=before,
                                    timeout=30_000)  # the progress moved: the live part was replaced
@@ -363,6 +367,7 @@ def test_a_refresh_keeps_the_forms_as_the_user_left_them_and_updates_the_live_pa
             assert "already exists" in rollout.locator(".error-box").inner_text()
             assert name.input_value() == "walk"
             assert page.input_value("form[data-post='/v1/trainings'] input[name=name]") == "half-typ"
+            assert "walk-copy" in train_on.locator("option").all_inner_texts() and train_on.input_value() == "walk"
         finally:
             api.delete(f"/v1/rollouts/{running['id']}")
             wait_for(api, f"/v1/rollouts/{running['id']}")

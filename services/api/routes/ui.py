@@ -98,7 +98,7 @@ def _choices(catalog) -> dict:
 
     models = catalog.models()
     return {"models": [m["name"] for m in models], "dt_models": [m["name"] for m in models if m["kind"] == DT],
-            "policies": catalog.registry.names() + [RANDOM], "datasets": [d["name"] for d in catalog.datasets()],
+            "policies": catalog.registry.names() + [RANDOM], "datasets": catalog.dataset_names(),  # names: no dataset opened
             "variants": list(TOKENIZERS), "pes": list(PE_MODES), "presets": list(PRESETS),
             "inference_modes": list(INFERENCE_MODES)}
 
@@ -155,7 +155,9 @@ def evaluation_fragment(job_id: JobId, viewer: ViewerDep, store: StoreDep) -> HT
     e = {**job, "model": job["params"]["request"]["model"], "request": job["params"]["request"]}
     result = job["result"] or {}
     histogram = charts.histogram(result.get("returns", []), "per-episode returns", "return") if result else ""
-    return _page("evaluation.html", e=e, histogram=histogram, replays=range(len(result.get("recordings") or [])),
+    # a recording is a video (MP4) or, where no H.264 encoder was there, an animated GIF: shown as an image
+    replays = [(k, not name.endswith(".gif")) for k, name in enumerate(result.get("recordings") or [])]
+    return _page("evaluation.html", e=e, histogram=histogram, replays=replays,
                  may_change=viewer.may_change)
 
 

@@ -39,7 +39,8 @@ async function errorHtml(response, title) {
 }
 
 // A page's live parts ([data-live]: tables, states, progress) are what a refresh replaces while its jobs run
-// ([data-poll]); its forms stay as the user left them, half-typed values and result messages included.
+// ([data-poll]); its forms stay as the user left them, half-typed values, selections and result messages
+// included, and only their choices are brought up to date.
 let timer = null;
 let shown = 0;  // which call of show() may still write #main: only the latest (an older, slower fragment is dropped)
 const POLL_MS = 1000;
@@ -81,12 +82,26 @@ async function show(refresh = false) {
   const polls = page.content.querySelector("[data-poll]") !== null;
   const now = [...main.querySelectorAll("[data-live]")], next = [...page.content.querySelectorAll("[data-live]")];
   if (refresh && now.length > 0 && now.length === next.length) {
+    refreshChoices(page.content);
     now.forEach((el, i) => { el.replaceWith(next[i]); hydrate(next[i]); });
   } else {
     main.replaceChildren(page.content);
     hydrate(main);
   }
   if (polls) timer = setTimeout(() => show(true), POLL_MS);  // live progress of running jobs
+}
+
+// A refresh brings the forms' choices up to date (the dataset a rollout has just begun), keeping each selection.
+function refreshChoices(next) {
+  const key = (select) => select.closest("form").getAttribute("data-post") + " " + select.name;
+  const fresh = new Map([...next.querySelectorAll("form[data-post] select[name]")].map((el) => [key(el), el]));
+  for (const select of main.querySelectorAll("form[data-post] select[name]")) {
+    const update = fresh.get(key(select));
+    if (!update || update.innerHTML === select.innerHTML) continue;
+    const chosen = select.value;
+    select.innerHTML = update.innerHTML;
+    if ([...select.options].some((o) => o.value === chosen)) select.value = chosen;
+  }
 }
 
 // Where a control's message goes: a form outside the live parts has its own .result; a control inside one
