@@ -228,6 +228,8 @@ def job_view(job: dict | None, kind: str) -> dict:
             "created": job["created"], "started": job["started"], "finished": job["finished"]}
 
 
+LIST_DEFAULT, LIST_MAX = 100, 1000  # jobs a list answers, newest first: by default, and at most
+ListLimit = Annotated[int, Query(ge=1, le=LIST_MAX, description=f"the newest this many (default {LIST_DEFAULT})")]
 StateFilter = Annotated[Optional[Literal[JOB_STATES]], Query(alias="state", description="only jobs in this state")]  # type: ignore[valid-type]
 
 
@@ -238,8 +240,9 @@ def job_routes(router: APIRouter, kind: str, collection: str, view: Callable[[di
     """
 
     @router.get(f"/v1/{collection}", dependencies=Read, name=f"list_{collection}", responses=errors(401, 422))
-    def list_jobs(store: StoreDep, state_: StateFilter = None) -> list[dict]:
-        return [view(j) for j in store.jobs(kind, state=state_)]
+    def list_jobs(store: StoreDep, state_: StateFilter = None, limit: ListLimit = LIST_DEFAULT) -> list[dict]:
+        """The newest ``limit`` jobs, newest first."""
+        return [view(j) for j in store.jobs(kind, state=state_, limit=limit)]
 
     @router.get(f"/v1/{collection}/{{job_id}}", dependencies=Read, name=f"get_{kind}", responses=errors(401, 404, 422))
     def get_job(job_id: JobId, store: StoreDep) -> dict:

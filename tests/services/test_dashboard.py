@@ -250,7 +250,11 @@ def test_the_pages_say_counts_and_intervals_in_words(server):
         assert store.claim_fire(busy["id"], float(slot))
         store.record_fire(busy["id"], float(slot), job_id=None, model=None, detail="skipped: the job queue was full")
     with server.client(READ) as api:
-        assert len(api.get(f"/v1/schedules/{busy['id']}").json()["runs"]) == 100  # the API lists the latest 100
+        view = api.get(f"/v1/schedules/{busy['id']}").json()
+        assert len(view["runs"]) == 100 and view["runs_total"] == 120  # the API lists the latest 100, and counts all
+        assert len(api.get("/v1/evaluations", params={"limit": 1}).json()) == 1
+        r = api.get("/v1/evaluations", params={"limit": 1001})
+        assert r.status_code == 422 and "less than or equal to 1000" in r.text
         row = next(tr for tr in api.get("/ui/fragments/schedules").text.split("<tr>") if busy["id"] in tr)
     assert "<td>120</td>" in row, row
     with server.client(WRITE) as api:

@@ -23,7 +23,7 @@ def schedule_view(store: Store, scheduler: Scheduler, schedule: dict | None) -> 
                      "job_id": fire_row["job_id"], "state": job["state"] if job else "skipped",
                      "result": job["result"] if job else None})
     return {"id": schedule["id"], **schedule["spec"], "created": schedule["created"], "next_run": scheduler.next_run(schedule["id"]),
-            "runs": runs}
+            "runs": runs, "runs_total": store.fire_count(schedule["id"])}  # runs: the newest 100 firings
 
 
 @router.post("/v1/schedules", status_code=201, responses=errors(401, 403, 409, 413, 415, 422))

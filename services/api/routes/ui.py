@@ -194,12 +194,15 @@ def _progress_text(job: dict) -> str:
 def jobs_fragment(viewer: ViewerDep, store: StoreDep, settings: SettingsDep, catalog: CatalogDep) -> HTMLResponse:
     from training.train import LOSS_CURVE, read_curve  # lazy: keeps start-up fast
 
-    groups, active = [], False
+    groups, active, drawn = [], False, set()
     for kind, key in (("rollout", "dataset"), ("training", "name")):
         rows = []
-        for j in store.jobs(kind, limit=50):
+        for j in store.jobs(kind, limit=50):  # newest first
             curve = None
-            if kind == "training":
+            if kind == "training" and j["params"]["name"] not in drawn:
+                # a model's curve is its newest job's: an older job of the name (failed, or resumed by that one) drew
+                # the run now in the name's directory, not its own
+                drawn.add(j["params"]["name"])
                 path = settings.home / "models" / j["params"]["name"] / LOSS_CURVE
                 if path.is_file():
                     points = read_curve(path)
@@ -227,8 +230,7 @@ def schedules_fragment(viewer: ViewerDep, store: StoreDep, scheduler: SchedulerD
     from services.api.routes.schedules import schedule_view
 
     rows = [{**v, "next_text": _when(v["next_run"]), "created_text": _when(v["created"]), "last": v["runs"][0] if v["runs"] else None,
-             "every_text": _every(v["interval_s"]) if v.get("interval_s") else "", "runs_total": store.fire_count(v["id"]),
-             "owner": s["owner"]}
+             "every_text": _every(v["interval_s"]) if v.get("interval_s") else "", "owner": s["owner"]}
             for s in store.schedules() for v in (schedule_view(store, scheduler, s),)]
     soon = time.time() + SCHEDULE_POLL_AHEAD_S
     active = any((r["last"] and r["last"]["state"] in ACTIVE) or (r["next_run"] is not None and r["next_run"] <= soon) for r in rows)
