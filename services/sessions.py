@@ -103,9 +103,11 @@ def decode_stream_step(message: bytes | None) -> tuple[np.ndarray, float]:
     return decode_frame(memoryview(message)[8:]), reward
 
 
-def decode_frame(data: bytes | memoryview) -> np.ndarray:
+def decode_frame(data: bytes | memoryview, name: str = "frame", field: str | None = None) -> np.ndarray:
+    """One observation from its raw bytes; ``name`` (and the request ``field``) say which, where a request holds several."""
     if len(data) != FRAME_BYTES:
-        raise Invalid(f"frame: expected {FRAME_BYTES} bytes (uint8, {'x'.join(map(str, OBS_SHAPE))} CHW), got {len(data)}")
+        raise Invalid(f"{name}: expected {FRAME_BYTES} bytes (uint8, {'x'.join(map(str, OBS_SHAPE))} CHW), got {len(data)}",
+                      field=field)
     return np.frombuffer(data, np.uint8).reshape(OBS_SHAPE).copy()  # writable, as torch wants
 
 

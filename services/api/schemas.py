@@ -350,5 +350,6 @@ class ActRequest(Strict):
             raise refuse("actions", f"give {n - 1} actions and {n - 1} rewards for {n} frames (one per frame but the last)")
         for i, a in enumerate(self.actions):
             if len(a) != len(ACTION_NVEC) or any(not 0 <= v < k for v, k in zip(a, ACTION_NVEC)):
-                raise refuse("actions", f"actions[{i}] = {a}: expected 4 sub-actions in ranges {ACTION_NVEC}")
+                ranges = ", ".join(f"0..{k - 1}" for k in ACTION_NVEC)
+                raise refuse("actions", f"actions[{i}] = {a}: expected {len(ACTION_NVEC)} sub-actions, in {ranges}")
         return self

@@ -78,6 +78,7 @@ NOT_IN_A_SCHEMA = [
     (("body",), r"frame: expected 27648 bytes"),  # a raw or base64 frame of another size
     (("body", "frame"), r"frame: not valid base64"),
     (("body", r"frames\[\d+\]"), r"frames\[\d+\]: not valid base64"),
+    (("body", r"frames\[\d+\]"), r"frames\[\d+\]: expected 27648 bytes"),  # one of a context's frames, of another size
     (("body", "frames"), r"at most \d+ frames \(the model's context\)"),
     (("body", "actions"), r"give \d+ actions and \d+ rewards for \d+ frames"),
     (("body", "target_rtg"), r"target_rtg applies to Decision Transformers only"),  # the model's kind, again the catalog's

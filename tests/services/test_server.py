@@ -374,7 +374,11 @@ def test_json_frames_act_and_bad_frames(server, model):
         r = c.post("/v1/act", json={"model": "tiny-expert", "frames": [b64]})
         assert r.status_code == 422 and "Decision Transformer" in r.text
         r = c.post("/v1/act", json={"model": "tiny-msat", "frames": [b64, b64], "actions": [[0, 0, 0, 5]], "rewards": [0.0]})
-        assert r.status_code == 422 and "actions[0]" in r.text
+        assert r.status_code == 422 and "actions[0] = [0, 0, 0, 5]: expected 4 sub-actions, in 0..2, 0..2, 0..2, 0..1" in r.text
+        short = base64.b64encode(b"12").decode()
+        r = c.post("/v1/act", json={"model": "tiny-msat", "frames": [b64, short], "actions": [[0, 0, 0, 1]], "rewards": [0.0]})
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "frames[1]"], r.text
+        assert "frames[1]: expected 27648 bytes" in r.text  # which of the context's frames
 
 
 def test_bad_input_names_the_field_and_the_choices(api):
