@@ -93,8 +93,9 @@ class RunnerConfig:
     """GPUs each Ray task asks for (a fraction packs runs on one GPU); 0 trains on CPU"""
 
     def __post_init__(self) -> None:
-        if self.episodes < 1 or self.envs < 1 or self.eval_workers < 1:
-            raise ValueError("episodes, envs and eval-workers must be >= 1")
+        for flag, value in (("--episodes", self.episodes), ("--envs", self.envs), ("--eval-workers", self.eval_workers)):
+            if value < 1:
+                raise ValueError(f"{flag} must be >= 1, got {value}")
         if self.parallel < 1:
             raise ValueError(f"parallel must be >= 1, got {self.parallel}")
         if self.threads is not None and self.threads < 1:

@@ -210,9 +210,11 @@ class TrainConfig:
         for name in ("batch_size", "epochs", "max_timesteps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not (0 < self.learning_rate <= 1 and 0 <= self.weight_decay <= 1 and 0 < self.grad_clip and self.warmup >= 0):
-            raise ValueError(f"learning_rate must be in (0, 1], weight_decay in [0, 1], grad_clip > 0 and warmup >= 0; got "
-                             f"{self.learning_rate}, {self.weight_decay}, {self.grad_clip}, {self.warmup}")
+        for name, ok, bounds in (("learning_rate", 0 < self.learning_rate <= 1, "in (0, 1]"),
+                                 ("weight_decay", 0 <= self.weight_decay <= 1, "in [0, 1]"),
+                                 ("grad_clip", 0 < self.grad_clip, "> 0"), ("warmup", self.warmup >= 0, ">= 0")):
+            if not ok:
+                raise ValueError(f"{name} must be {bounds}, got {getattr(self, name)}")
         if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
             raise ValueError(f"betas must be two numbers in [0, 1), got {self.betas}")
         if self.batch_size * self.model.context_len > MAX_BATCH_STEPS:

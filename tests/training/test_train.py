@@ -84,8 +84,8 @@ def test_training_settings_are_checked_before_any_data_is_read(tmp_path):
         proc = run_cli("train", "--data", tmp_path / "nowhere", "--out", tmp_path / "x", "--preset", "tiny", flag, value, check=False)
         refusal = " ".join(proc.stderr.replace("│", " ").split())
         assert proc.returncode == 2 and expected in refusal and "Traceback" not in proc.stderr, (flag, proc.stderr)
-    for bad, expected in (({"betas": (0.9,)}, "betas must be two numbers in [0, 1)"), ({"warmup": -5}, "warmup >= 0"),
-                          ({"grad_clip": 0.0}, "grad_clip > 0"), ({"embd_pdrop": -0.1}, "embd_pdrop must be in [0, 1)")):
+    for bad, expected in (({"betas": (0.9,)}, "betas must be two numbers in [0, 1)"), ({"warmup": -5}, "warmup must be >= 0, got -5"),
+                          ({"grad_clip": 0.0}, "grad_clip must be > 0, got 0.0"), ({"weight_decay": 2.0}, "weight_decay must be in [0, 1], got 2.0"), ({"embd_pdrop": -0.1}, "embd_pdrop must be in [0, 1)")):
         with pytest.raises(ValueError, match=re.escape(expected)):
             preset_config("tiny", **bad)
     config = preset_config("tiny", embd_pdrop=0.2, weight_decay=0.0, grad_clip=5.0, betas=(0.8, 0.9), max_timestep=600, in_memory=False)
