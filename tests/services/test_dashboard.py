@@ -127,11 +127,12 @@ def test_every_page_with_a_write_token_then_a_replay_plays_a_submit_error_shows_
     page.goto(f"{server.url}/ui#evaluations")
     page.wait_for_selector("form[data-post='/v1/evaluations'] select[name=model]")
     assert page.locator("select[name=model] option").all_inner_texts() == ["tiny-msat", "tiny-expert", "random"]
-    page.fill("form[data-post='/v1/evaluations'] input[name=episodes]", "100000")
+    page.fill("form[data-post='/v1/evaluations'] input[name=episodes]", "2")
+    page.fill("form[data-post='/v1/evaluations'] input[name=record]", "3")  # each within its bounds, together not
     page.click("form[data-post='/v1/evaluations'] button")
     page.wait_for_selector("form[data-post='/v1/evaluations'] .error-box")
     said = page.inner_text("form[data-post='/v1/evaluations'] .error-box")
-    assert "episodes" in said and "settings: max_eval_episodes" in said and "{" not in said, said
+    assert "record" in said and "record 3 is more than the 2 episodes" in said and "{" not in said, said
     page.goto(f"{server.url}/ui#jobs")
     page.wait_for_selector("form.submit-rollout")
     page.fill("form.submit-rollout input[name=dataset]", "walk")
@@ -274,6 +275,30 @@ def test_the_rollout_form_s_bounds_are_the_server_s(server):
             r = api.post("/v1/rollouts", json={**base, name: top + 1})
             assert r.status_code == 422 and name in r.text, (name, top, r.status_code, r.text)
     assert not (server.home / "datasets" / "never-made").exists()
+
+
+def test_the_other_forms_bounds_are_the_server_s(server):
+    """The evaluation, analysis and schedule forms' limits are the API's too: one past each is a 422 naming it."""
+    def limits(fragment: str) -> dict[str, tuple[str, str]]:
+        return {name: (lo, hi) for name, lo, hi in re.findall(r'<input name="(\w+)" type="number" value="[^"]*" min="([\d.]+)" max="(\d+)"',
+                                                              api.get(f"/ui/fragments/{fragment}").text)}
+
+    with server.client(WRITE) as api:
+        before = len(api.get("/v1/evaluations").json()), len(api.get("/v1/analyses").json()), len(api.get("/v1/schedules").json())
+        evaluation, analysis, schedule = limits("evaluations"), limits("attention"), limits("schedules")
+        assert set(evaluation) == {"episodes", "record"} and set(analysis) == {"episodes"}, (evaluation, analysis)
+        assert set(schedule) == {"interval_s", "episodes"}, schedule
+        refused = [("/v1/evaluations", {"model": "random", "episodes": int(evaluation["episodes"][1]) + 1}, "episodes"),
+                   ("/v1/evaluations", {"model": "random", "episodes": 20, "record": int(evaluation["record"][1]) + 1}, "record"),
+                   ("/v1/analyses", {"model": "tiny-msat", "episodes": int(analysis["episodes"][1]) + 1}, "episodes"),
+                   ("/v1/schedules", {"model": "random", "interval_s": float(schedule["interval_s"][0]) / 2}, "less than the minimum"),
+                   ("/v1/schedules", {"model": "random", "interval_s": int(schedule["interval_s"][1]) + 1}, "interval_s"),
+                   ("/v1/schedules", {"model": "random", "interval_s": 3600, "episodes": int(schedule["episodes"][1]) + 1}, "episodes")]
+        for route, body, named in refused:
+            r = api.post(route, json=body)
+            assert r.status_code == 422 and named in r.text, (route, body, r.status_code, r.text)
+        after = len(api.get("/v1/evaluations").json()), len(api.get("/v1/analyses").json()), len(api.get("/v1/schedules").json())
+        assert after == before  # nothing was submitted
 
 
 def test_an_interval_is_said_in_the_largest_whole_unit():

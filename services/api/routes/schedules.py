@@ -30,7 +30,8 @@ def schedule_view(store: Store, scheduler: Scheduler, schedule: dict | None) -> 
 def create_schedule(req: ScheduleRequest, settings: SettingsDep, catalog: CatalogDep, store: StoreDep,
                     scheduler: SchedulerDep, owner: WriteCaller) -> dict:
     if req.interval_s is not None and req.interval_s < settings.min_schedule_interval_s:
-        raise Invalid(f"at least {settings.min_schedule_interval_s} s (settings: min_schedule_interval_s)", field="interval_s")
+        raise Invalid(f"interval_s {req.interval_s:g} s is less than the minimum of {settings.min_schedule_interval_s:g} s "
+                      "(settings: min_schedule_interval_s)", field="interval_s")
     check_episodes(settings, req.episodes)
     check_schedules(settings, len(store.schedules()))
     if req.model is not None:

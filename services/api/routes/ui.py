@@ -24,7 +24,7 @@ from jinja2 import Environment, FileSystemLoader, select_autoescape
 from datasets.names import NAME_PATTERN
 from services.api import charts
 from services.api.deps import CatalogDep, JobId, SchedulerDep, SettingsDep, StoreDep, calling_token, read_scope, reading
-from services.api.schemas import RolloutRequest
+from services.api.schemas import AnalysisRequest, EvaluationRequest, RolloutRequest, ScheduleRequest
 from services.errors import NotFound
 from services.policy_factory import DT, RANDOM
 from services.store import ACTIVE  # a page showing a job in one of these states refreshes itself (app.js: data-poll)
@@ -72,9 +72,15 @@ def _when(t: float | None) -> str:
 
 
 @functools.cache
-def _rollout_bounds() -> dict:
-    """The rollout request's JSON-schema properties, built once (the jobs page asks every second while a job runs)."""
-    return RolloutRequest.model_json_schema()["properties"]
+def _bounds(request: type) -> dict[str, dict]:
+    """A request's JSON-schema bounds by field (``maximum``, ``minimum``; an optional field's from its
+    number branch), built once per request type (a page asks every second while a job runs): a
+    form's limits are the API's."""
+    out = {}
+    for name, prop in request.model_json_schema()["properties"].items():
+        branches = prop.get("anyOf", [prop])
+        out[name] = next((b for b in branches if "maximum" in b or "minimum" in b), prop)
+    return out
 
 
 def _time_unit(span_s: float) -> tuple[str, float]:
@@ -140,11 +146,12 @@ def models_fragment(scope: Scope, catalog: CatalogDep, store: StoreDep) -> HTMLR
 
 
 @router.get("/ui/fragments/evaluations")
-def evaluations_fragment(scope: Scope, store: StoreDep, catalog: CatalogDep) -> HTMLResponse:
+def evaluations_fragment(scope: Scope, store: StoreDep, catalog: CatalogDep, settings: SettingsDep) -> HTMLResponse:
     rows = [{**j, "model": j["params"]["request"]["model"], "request": j["params"]["request"], "created_text": _when(j["created"])}
             for j in store.jobs("evaluation", limit=200)]
     return _page("evaluations.html", evaluations=rows, can_write=scope == "write", choices=_choices(catalog),
-                 active=any(r["state"] in ACTIVE for r in rows))
+                 active=any(r["state"] in ACTIVE for r in rows), max_episodes=settings.max_eval_episodes,
+                 max_record=_bounds(EvaluationRequest)["record"]["maximum"])
 
 
 @router.get("/ui/fragments/evaluations/{job_id}")
@@ -217,7 +224,7 @@ def jobs_fragment(viewer: ViewerDep, store: StoreDep, settings: SettingsDep, cat
                          "curve": curve, "bar": bar})
             active |= j["state"] in ACTIVE
         groups.append((kind, rows))
-    bounds = _rollout_bounds()  # the request's own bounds, then the server's settings
+    bounds = _bounds(RolloutRequest)  # the request's own bounds, then the server's settings
     return _page("jobs.html", groups=groups, can_write=viewer.can_write, may_change=viewer.may_change, active=active,
                  choices=_choices(catalog),
                  max_workers=settings.max_rollout_workers, max_steps=settings.max_rollout_steps,
@@ -226,7 +233,8 @@ def jobs_fragment(viewer: ViewerDep, store: StoreDep, settings: SettingsDep, cat
 
 
 @router.get("/ui/fragments/schedules")
-def schedules_fragment(viewer: ViewerDep, store: StoreDep, scheduler: SchedulerDep, catalog: CatalogDep) -> HTMLResponse:
+def schedules_fragment(viewer: ViewerDep, store: StoreDep, scheduler: SchedulerDep, catalog: CatalogDep,
+                       settings: SettingsDep) -> HTMLResponse:
     from services.api.routes.schedules import schedule_view
 
     rows = [{**v, "next_text": _when(v["next_run"]), "created_text": _when(v["created"]), "last": v["runs"][0] if v["runs"] else None,
@@ -235,7 +243,8 @@ def schedules_fragment(viewer: ViewerDep, store: StoreDep, scheduler: SchedulerD
     soon = time.time() + SCHEDULE_POLL_AHEAD_S
     active = any((r["last"] and r["last"]["state"] in ACTIVE) or (r["next_run"] is not None and r["next_run"] <= soon) for r in rows)
     return _page("schedules.html", schedules=rows, can_write=viewer.can_write, may_change=viewer.may_change,
-                 choices=_choices(catalog), active=active)
+                 choices=_choices(catalog), active=active, max_episodes=settings.max_eval_episodes,
+                 min_interval=settings.min_schedule_interval_s, max_interval=_bounds(ScheduleRequest)["interval_s"]["maximum"])
 
 
 @router.get("/ui/fragments/attention")
@@ -246,6 +255,7 @@ def attention_fragment(scope: Scope, store: StoreDep, catalog: CatalogDep) -> HT
         rows.append({**j, "request": j["params"]["request"],
                      "rollout": list(zip(result.get("types", []), (result.get("rollout") or {}).get("values", [])))})
     return _page("attention.html", analyses=rows, can_write=scope == "write", choices=_choices(catalog),
+                 max_episodes=_bounds(AnalysisRequest)["episodes"]["maximum"],
                  active=any(r["state"] in ACTIVE for r in rows))
 
 
