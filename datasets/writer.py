@@ -318,6 +318,12 @@ class DatasetWriter:
         self.directory = Path(directory)
         self.manifest = manifest
 
+    @staticmethod
+    def check_new(directory: Path) -> None:
+        """DatasetError if ``directory`` holds a dataset already (a new one is written only into a new directory)."""
+        if (Path(directory) / MANIFEST_NAME).exists():
+            raise DatasetError(f"{Path(directory) / MANIFEST_NAME}: a dataset already exists here; choose a new directory")
+
     @classmethod
     def create(
         cls,
@@ -332,8 +338,7 @@ class DatasetWriter:
     ) -> "DatasetWriter":
         directory = Path(directory)
         compression_kwargs(codec, level)  # validates the codec name
-        if (directory / MANIFEST_NAME).exists():
-            raise DatasetError(f"{directory / MANIFEST_NAME}: a dataset already exists here; choose a new directory")
+        cls.check_new(directory)
         try:
             directory.mkdir(parents=True, exist_ok=True)
         except OSError as exc:  # a file there, or a place this process cannot write

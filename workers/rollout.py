@@ -120,6 +120,8 @@ def roll_out(
     """Run a rollout job to completion (or cancellation). Returns the committed totals (with a
     ``continues`` config, those of the whole dataset: what it had, and what this run added)."""
     spec = policy_spec(config, registry)
+    if not config.continues:
+        DatasetWriter.check_new(config.out)  # refused before Ray starts
     # Ray is joined before anything is written: a cluster that is not there leaves no empty dataset behind
     started = config.workers > 0 and ensure_ray(config.address)
     try:

@@ -36,7 +36,7 @@ def rollout(
 ) -> None:
     """Play whole episodes with a policy on Ray actors and write them into a sharded dataset."""
     # lazy
-    from datasets import DatasetError
+    from datasets import DatasetError, DatasetWriter
     from training.progress import progress_bar
     from workers.policy_registry import PolicyRegistry
     from workers.rollout_config import RolloutConfig
@@ -49,10 +49,11 @@ def rollout(
         )
         reg = PolicyRegistry(registry)
         if policy != "random":
-            reg.card(policy)  # unknown or malformed names fail here, before any work starts
-    except (ValueError, KeyError) as exc:
+            reg.load_net(policy)  # unknown, malformed or altered policies fail here, before any work starts
+        DatasetWriter.check_new(out)
+    except (ValueError, KeyError, OSError, DatasetError) as exc:
         fail(message(exc), 2)
-    from workers.rollout import roll_out  # lazy: torch, Ray and ViZDoom, once the request is known to be good
+    from workers.rollout import roll_out  # lazy: Ray and ViZDoom, once the request is known to be good
 
     bar = progress_bar(steps)
 
@@ -66,10 +67,10 @@ def rollout(
     previous = signal.signal(signal.SIGINT, lambda *_: stop.set())  # first Ctrl-C: stop cleanly
     try:
         result = roll_out(config, on_progress, stop, registry=reg)
-    except (DatasetError, OSError) as exc:  # --out already a dataset (or not creatable), --address no cluster, a policy file gone
+    except ConnectionError as exc:  # --address: no cluster answers there
         fail(str(exc), 2)
-    except ValueError as exc:  # the policy's file differs from its card
-        fail(message(exc), 2)
+    except DatasetError as exc:
+        fail(str(exc))
     finally:
         signal.signal(signal.SIGINT, previous)
         bar.close()
