@@ -36,7 +36,7 @@ import torch
 from datasets import ContextWindowSampler, TrajectoryDataset
 from datasets.schema import ACTION_NVEC
 from training.action_structure import resolve_groups
-from training.config import ModelConfig, TrainConfig
+from training.config import AUTO_GROUPS, ModelConfig, TrainConfig
 from training.models import DecisionTransformer
 from training.precision import Precision, machine_info, resolve_precision
 from training.progress import cpu_seconds_per_step
@@ -293,15 +293,18 @@ def train(
     return metrics
 
 
-def check_run_directory(out: Path, resume: bool) -> Path:
+def check_run_directory(out: Path, resume: bool, config: TrainConfig | None = None) -> Path:
     """The checkpoint path of a run in ``out``, once it is known that the run can start there: with
-    ``resume`` the checkpoint must be there, without it must not. Cheap, so the CLI asks it before it
-    reads (and checksums) any data."""
+    ``resume`` the checkpoint must be there (and, given ``config`` whose groups are not read from the
+    data, have been trained with it), without it must not. Cheap, so the CLI asks it before it reads
+    (and checksums) any data."""
     ckpt_path = Path(out) / CHECKPOINT
     if resume and not ckpt_path.is_file():
         raise FileNotFoundError(f"--resume given but {ckpt_path} does not exist")
     if not resume and ckpt_path.exists():
         raise FileExistsError(f"{ckpt_path} already exists; pass --resume to continue it or choose another --out")
+    if resume and config is not None and config.model.groups != AUTO_GROUPS:
+        _saved_checkpoint(ckpt_path, config, torch.device("cpu"))
     return ckpt_path
 
 

@@ -69,7 +69,7 @@ def train_dt(
         if betas is not None:
             overrides["betas"] = _betas(betas)
         config = preset_config(preset, variant=variant, pe=pe, seed=seed, **overrides)
-        check_run_directory(out, resume)  # the output and the device first: checking the data's checksums takes long
+        check_run_directory(out, resume, config)  # the output, a resumed config and the device first: checking the data takes long
         resolve_device(config.device)
         with TrajectoryDataset.open(data, verify_checksums=verify_checksums) as dataset:
             auto_target, _ = resolve_target_rtg("auto", float(dataset.episode_returns.max()))
