@@ -99,5 +99,8 @@ def policies(registry: Registry = None) -> None:
         fail(message(exc), 2)
     for card in cards:
         ev = card["evaluation"]
-        typer.echo(f"{card['name']:24s} {card['frames_trained']:>12,} frames   return {ev['return_mean']:6.2f} ± {ev['return_std']:5.2f} "
-                   f"({ev['episodes']} episodes)")
+        try:
+            typer.echo(f"{card['name']:24s} {card['frames_trained']:>12,} frames   return {ev['return_mean']:6.2f} ± "
+                       f"{ev['return_std']:5.2f} ({ev['episodes']} episodes)")
+        except (KeyError, TypeError, ValueError) as exc:  # a card that lacks a field it prints, or holds text for a number
+            fail(f"{reg.root / card['name'] / 'card.json'}: malformed policy card ({type(exc).__name__}: {exc})", 2)

@@ -15,6 +15,16 @@ app = typer.Typer(help="Look inside a Decision Transformer: value contributions,
                   invoke_without_command=True)
 
 
+def _home() -> Path:
+    """CORRIDOR_HOME, as the server reads it; a bad setting exits naming it (not as a bad model)."""
+    from services.settings import load_settings  # lazy
+
+    try:
+        return load_settings().home
+    except ValueError as exc:
+        fail(str(exc), 2)
+
+
 def _decision_transformer(model: str, home: Optional[Path], registry: Optional[Path], target_rtg: str):
     """(run directory, name, target) of a Decision Transformer given as a run, its model.pt or a
     model name the server's catalog knows; exits naming the problem otherwise."""
@@ -28,9 +38,8 @@ def _decision_transformer(model: str, home: Optional[Path], registry: Optional[P
             name = facts.get("model", path.name)
         else:
             from services.catalog import Catalog
-            from services.settings import load_settings
 
-            source, facts = Catalog(home if home is not None else load_settings().home, registry).source(model, target_rtg=target_rtg)
+            source, facts = Catalog(home if home is not None else _home(), registry).source(model, target_rtg=target_rtg)
             name = model
     except (KeyError, ValueError, FileNotFoundError) as exc:
         fail(message(exc) + " (a model is a training run directory, its model.pt, or a model name in CORRIDOR_HOME)", 2)

@@ -4,6 +4,7 @@ environment, optionally keeping the first episodes as videos."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -37,8 +38,11 @@ def eval_cmd(
 
     if not 0 <= record <= episodes:
         fail(f"--record must be between 0 and the {episodes} episodes, got {record}", 2)
-    if out is not None and (out.is_dir() or not out.parent.is_dir()):  # found out before the episodes are played, not after
-        fail(f"--out {out}: {'a directory' if out.is_dir() else 'its directory does not exist'}; give a file in an existing directory", 2)
+    if out is not None:  # found out before the episodes are played, not after
+        why = ("a directory" if out.is_dir() else "its directory does not exist" if not out.parent.is_dir()
+               else "its directory is not writable" if not os.access(out.parent, os.W_OK) else None)
+        if why:
+            fail(f"--out {out}: {why}; give a file in an existing directory this user may write", 2)
     try:
         source, extra = resolve(model, seed=seed, greedy=greedy, target_rtg=target_rtg, registry=registry)
         from workers.evaluation import evaluate_parallel  # lazy: torch and ViZDoom, once the model is known

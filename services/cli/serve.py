@@ -30,7 +30,11 @@ def serve(
     try:
         settings = load_settings(**overrides)
         settings.database_path()
-    except ValueError as exc:
+        if settings.ray_address:
+            from workers.rollout import check_ray_address  # lazy
+
+            check_ray_address(settings.ray_address)
+    except (ValueError, ConnectionError) as exc:
         fail(str(exc), 2)
     settings, token = settings.with_generated_token()
     if token:

@@ -108,7 +108,7 @@ def one_line_refusal(proc, *expected: str) -> None:
         assert phrase in text, (phrase, text)
 
 
-def test_a_rollout_to_no_cluster_is_refused_at_once_and_writes_nothing(tmp_path):
+def test_a_rollout_to_no_cluster_or_onto_a_dataset_is_refused_at_once_and_writes_nothing(tmp_path, random_dataset):
     from harness import free_port
 
     out = tmp_path / "d"
@@ -116,6 +116,8 @@ def test_a_rollout_to_no_cluster_is_refused_at_once_and_writes_nothing(tmp_path)
     proc = run_cli("rollout", "--steps", 50, "--workers", 1, "--address", address, "--out", out, check=False, timeout=60)
     one_line_refusal(proc, f"Ray address '{address}': nothing answers")
     assert not out.exists()  # no empty dataset left to refuse the next try
+    one_line_refusal(run_cli("rollout", "--steps", 50, "--workers", 1, "--out", random_dataset, check=False, timeout=60),
+                     "a dataset already exists here")  # before Ray is started for it
 
 
 def test_a_training_into_a_finished_run_is_refused_before_its_data_is_read(tmp_path):
@@ -146,6 +148,11 @@ def test_bad_server_settings_are_one_line_naming_the_variable_and_never_the_toke
     one_line_refusal(run_cli("serve", check=False, env={**env, "CORRIDOR_PORT": "70000"}),
                      "bad settings: CORRIDOR_PORT: Input should be less than or equal to 65535 (got '70000')")
     one_line_refusal(run_cli("serve", "--port", 70000, check=False, env=env), "bad settings: --port:")
+    from harness import free_port
+
+    address = f"127.0.0.1:{free_port()}"
+    one_line_refusal(run_cli("serve", check=False, env={**env, "CORRIDOR_RAY_ADDRESS": address}, timeout=60),
+                     f"Ray address '{address}': nothing answers")
     secret = "a-secret-token-of-30-characters"
     for tokens, expected in ((secret, "CORRIDOR_TOKENS is not valid JSON"),
                              (json.dumps({secret: "admin"}), "CORRIDOR_TOKENS: Input should be 'read' or 'write'")):
