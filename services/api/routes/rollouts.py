@@ -60,11 +60,11 @@ def continue_rollout(job_id: JobId, settings: SettingsDep, catalog: CatalogDep, 
     except ValidationError as exc:
         raise Conflict(f"rollout {job_id}'s request no longer passes this server's checks: "
                        + "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())) from None
-    check_rollout(settings, req.steps, req.workers, req.envs_per_worker)
-    try:
+    try:  # the request passed when the rollout started: what changed is the server (its limits, its policies)
+        check_rollout(settings, req.steps, req.workers, req.envs_per_worker)
         check_policy(catalog, req.policy)
-    except Invalid as exc:  # the policy was there when the rollout started: the request is fine, the server changed
-        raise Conflict(f"rollout {job_id}'s policy is gone: {exc}") from None
+    except Invalid as exc:
+        raise Conflict(f"rollout {job_id}'s request no longer passes this server's checks: {exc}") from None
     catalog.dataset_path(req.dataset)  # 404 if it never got a manifest
     params = {**job["params"], "continues": job_id}
     new_id = submit_named(jobs, store, settings, "rollout", params, None, f"a rollout into dataset {req.dataset!r}",

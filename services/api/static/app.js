@@ -121,14 +121,15 @@ function slotFor(control, key) {
 }
 
 // A control's request, its button disabled until the answer (a double click sends one); null when the server
-// did not answer, which its slot then says.
-async function send(control, url, options) {
+// did not answer, which ``slot`` then says. The slot is found before the request: a refresh meanwhile may
+// replace the live part the control was in.
+async function send(control, slot, url, options) {
   const button = control.tagName === "FORM" ? control.querySelector("button") : control;
   button.disabled = true;
   try {
     return await api(url, options);
   } catch (error) {
-    if (error.message !== "401") slotFor(control, url).innerHTML = `<div class="error-box"><b>the server did not answer</b> <p>${text(String(error))}</p></div>`;
+    if (error.message !== "401") slot.innerHTML = `<div class="error-box"><b>the server did not answer</b> <p>${text(String(error))}</p></div>`;
     return null;
   } finally {
     button.disabled = false;
@@ -145,10 +146,10 @@ function hydrate(root) {
   }
   for (const button of root.querySelectorAll("[data-cancel], [data-delete]")) {
     button.onclick = async () => {
-      const url = button.dataset.cancel || button.dataset.delete;
-      const r = await send(button, url, { method: "DELETE" });
+      const url = button.dataset.cancel || button.dataset.delete, slot = slotFor(button, url);
+      const r = await send(button, slot, url, { method: "DELETE" });
       if (r === null) return;
-      slotFor(button, url).innerHTML = r.ok ? "" : await errorHtml(r, "refused");
+      slot.innerHTML = r.ok ? "" : await errorHtml(r, "refused");
       if (r.ok) show(true);
     };
   }
@@ -161,11 +162,11 @@ function hydrate(root) {
         body[k] = f.elements[k].type === "number" ? Number(v) : v;
       }
       // getAttribute: a form's named controls shadow its properties (an input named "dataset" is form.dataset)
-      const url = f.getAttribute("data-post");
-      const r = await send(f, url, { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+      const url = f.getAttribute("data-post"), slot = slotFor(f, url);
+      const r = await send(f, slot, url, { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
       if (r === null) return;
-      slotFor(f, url).innerHTML = r.ok ? "submitted" : await errorHtml(r, "not submitted");
-      if (r.ok) setTimeout(() => show(true), 500);
+      slot.innerHTML = r.ok ? "submitted" : await errorHtml(r, "not submitted");
+      if (r.ok) { clearTimeout(timer); timer = setTimeout(() => show(true), 500); }  // the timer: logging out stops it
     };
   }
 }
