@@ -8,7 +8,7 @@ Note: ``datasets`` is also the import name of Hugging Face's library. Inside thi
 name means this package; the test suite checks that ``import datasets`` resolves here.
 """
 
-from datasets.errors import DatasetError, ManifestError, ShardError
+from datasets.errors import DatasetError, DatasetExists, ManifestError, ShardError
 from datasets.manifest import FORMAT_VERSION, Manifest, ShardEntry
 from datasets.reader import Episode, TrajectoryDataset
 from datasets.sampler import ContextWindowSampler, WindowBatch
@@ -23,6 +23,7 @@ __all__ = [
     "CODECS",
     "ContextWindowSampler",
     "DatasetError",
+    "DatasetExists",
     "DatasetWriter",
     "Episode",
     "EpisodeBuffer",

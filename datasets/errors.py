@@ -26,5 +26,9 @@ class ManifestError(_FileError):
     """The manifest is missing, unreadable, of an unknown version or inconsistent."""
 
 
+class DatasetExists(_FileError):
+    """A new dataset was to be written where one is already (a bad output path, not a damaged dataset)."""
+
+
 class ShardError(_FileError):
     """A shard file is missing, truncated, tampered with or does not follow the schema."""

@@ -22,7 +22,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from datasets.errors import DatasetError, ShardError
+from datasets.errors import DatasetError, DatasetExists, ShardError
 from datasets.manifest import MANIFEST_NAME, SHARD_NAME_RE, Manifest, ShardEntry, check_shard_name
 from datasets.schema import (
     ACTION_NVEC,
@@ -320,9 +320,9 @@ class DatasetWriter:
 
     @staticmethod
     def check_new(directory: Path) -> None:
-        """DatasetError if ``directory`` holds a dataset already (a new one is written only into a new directory)."""
+        """DatasetExists if ``directory`` holds a dataset already (a new one is written only into a new directory)."""
         if (Path(directory) / MANIFEST_NAME).exists():
-            raise DatasetError(f"{Path(directory) / MANIFEST_NAME}: a dataset already exists here; choose a new directory")
+            raise DatasetExists(Path(directory) / MANIFEST_NAME, "a dataset already exists here; choose a new directory")
 
     @classmethod
     def create(

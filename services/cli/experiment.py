@@ -26,7 +26,7 @@ def experiment_data(
 ) -> None:
     """Make a regime's dataset with one command; its manifest records the recipe (same recipe, same manifest hash)."""
     # lazy
-    from datasets import DatasetError, DatasetWriter, TrajectoryDataset
+    from datasets import DatasetError, DatasetExists, TrajectoryDataset
     from experiments.recipes import regime as find_regime
     from workers.policy_registry import PolicyRegistry
     from workers.rollout_config import RolloutConfig
@@ -38,16 +38,12 @@ def experiment_data(
         reg = PolicyRegistry(registry)
         if r.policy != "random":
             reg.card(r.policy)
-        try:
-            DatasetWriter.check_new(out)
-        except DatasetError as exc:  # a bad --out: exit 2, as every bad input
-            raise ValueError(str(exc)) from None
         from workers.rollout import roll_out  # lazy: torch and Ray, once the recipe is known to be good
 
         result = roll_out(config, registry=reg)
         with TrajectoryDataset.open(out) as ds:
             digest = ds.manifest.sha256()
-    except (ValueError, KeyError, ConnectionError) as exc:  # ConnectionError: --address is no running cluster
+    except (ValueError, KeyError, ConnectionError, DatasetExists) as exc:  # --address no running cluster; --out a dataset already
         fail(message(exc), 2)
     except DatasetError as exc:
         fail(str(exc))

@@ -36,7 +36,7 @@ def rollout(
 ) -> None:
     """Play whole episodes with a policy on Ray actors and write them into a sharded dataset."""
     # lazy
-    from datasets import DatasetError, DatasetWriter
+    from datasets import DatasetError, DatasetExists
     from training.progress import progress_bar
     from workers.policy_registry import PolicyRegistry
     from workers.rollout_config import RolloutConfig
@@ -50,8 +50,7 @@ def rollout(
         reg = PolicyRegistry(registry)
         if policy != "random":
             reg.load_net(policy)  # unknown, malformed or altered policies fail here, before any work starts
-        DatasetWriter.check_new(out)
-    except (ValueError, KeyError, OSError, DatasetError) as exc:
+    except (ValueError, KeyError, OSError) as exc:
         fail(message(exc), 2)
     from workers.rollout import roll_out  # lazy: Ray and ViZDoom, once the request is known to be good
 
@@ -67,7 +66,7 @@ def rollout(
     previous = signal.signal(signal.SIGINT, lambda *_: stop.set())  # first Ctrl-C: stop cleanly
     try:
         result = roll_out(config, on_progress, stop, registry=reg)
-    except ConnectionError as exc:  # --address: no cluster answers there
+    except (ConnectionError, DatasetExists) as exc:  # --address: no cluster answers there; --out: a dataset already (before Ray)
         fail(str(exc), 2)
     except DatasetError as exc:
         fail(str(exc))
