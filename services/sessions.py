@@ -103,10 +103,10 @@ def decode_stream_step(message: bytes | None) -> tuple[np.ndarray, float]:
     return decode_frame(memoryview(message)[8:]), reward
 
 
-def decode_frame(data: bytes | memoryview, name: str = "frame", field: str | None = None) -> np.ndarray:
-    """One observation from its raw bytes; ``name`` (and the request ``field``) say which, where a request holds several."""
+def decode_frame(data: bytes | memoryview, field: str | None = None) -> np.ndarray:
+    """One observation from its raw bytes; ``field`` names it where a request holds several (``frames[3]``)."""
     if len(data) != FRAME_BYTES:
-        raise Invalid(f"{name}: expected {FRAME_BYTES} bytes (uint8, {'x'.join(map(str, OBS_SHAPE))} CHW), got {len(data)}",
+        raise Invalid(f"{field or 'frame'}: expected {FRAME_BYTES} bytes (uint8, {'x'.join(map(str, OBS_SHAPE))} CHW), got {len(data)}",
                       field=field)
     return np.frombuffer(data, np.uint8).reshape(OBS_SHAPE).copy()  # writable, as torch wants
 

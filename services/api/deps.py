@@ -102,10 +102,15 @@ async def writing_token(settings: SettingsDep, credentials: Annotated[Optional[H
     return token_id(credentials.credentials)
 
 
+def owns(owner: str | None, caller: str) -> bool:
+    """Whether ``caller`` may cancel, continue or delete what ``owner`` submitted: only that token may (a
+    job or schedule submitted before jobs had owners, or by the server itself, is anyone's with write scope)."""
+    return owner is None or owner == caller
+
+
 def check_owner(thing: str, owner: str | None, caller: str, action: str) -> None:
-    """Only the token that submitted a job or a schedule may ``action`` it (403 for another token; one
-    submitted before jobs had owners, or by the server itself, is anyone's with write scope)."""
-    if owner is not None and owner != caller:
+    """Only the token that submitted a job or a schedule may ``action`` it (403 for another token, ``owns``)."""
+    if not owns(owner, caller):
         raise Forbidden(f"{thing} was submitted with another token; only that token may {action} it")
 
 

@@ -138,7 +138,7 @@ def act(req: ActRequest, catalog: CatalogDep, sessions: SessionsDep, owner: Call
     n = len(req.frames)  # ActRequest checked the actions and rewards against it
     if n > K:
         raise Invalid(f"at most {K} frames (the model's context)", field="frames")
-    frames = np.stack([decode_frame(_b64(f, f"frames[{i}]"), f"frames[{i}]", f"frames[{i}]") for i, f in enumerate(req.frames)])
+    frames = np.stack([decode_frame(_b64(f, f"frames[{i}]"), f"frames[{i}]") for i, f in enumerate(req.frames)])
     target, _ = resolve_target_rtg(req.target_rtg, float(card["data"]["return"]["max"]))
     context = Context(frames, np.array(req.actions, np.int64).reshape(n - 1, len(ACTION_NVEC)), np.array(req.rewards, np.float64),
                       target_rtg=target, timestep=req.timestep, greedy=req.greedy)

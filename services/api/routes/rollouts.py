@@ -55,16 +55,17 @@ def continue_rollout(job_id: JobId, settings: SettingsDep, catalog: CatalogDep, 
         raise Conflict(f"rollout {job_id} is {old['state']}; only an interrupted or cancelled rollout is continued")
     if (job["progress"] or {}).get("continued_by"):
         raise Conflict(f"rollout {job_id} was continued already, by job {job['progress']['continued_by']}")
+    # the request passed when the rollout started: what may have changed is the server (its checks, limits, policies)
+    stale = f"rollout {job_id}'s request no longer passes this server's checks: "
     try:
-        req = RolloutRequest.model_validate(old["request"])  # the request's checks of now, as the settings' below
+        req = RolloutRequest.model_validate(old["request"])
     except ValidationError as exc:
-        raise Conflict(f"rollout {job_id}'s request no longer passes this server's checks: "
-                       + "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())) from None
-    try:  # the request passed when the rollout started: what changed is the server (its limits, its policies)
+        raise Conflict(stale + "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())) from None
+    try:
         check_rollout(settings, req.steps, req.workers, req.envs_per_worker)
         check_policy(catalog, req.policy)
     except Invalid as exc:
-        raise Conflict(f"rollout {job_id}'s request no longer passes this server's checks: {exc}") from None
+        raise Conflict(stale + str(exc)) from None
     catalog.dataset_path(req.dataset)  # 404 if it never got a manifest
     params = {**job["params"], "continues": job_id}
     new_id = submit_named(jobs, store, settings, "rollout", params, None, f"a rollout into dataset {req.dataset!r}",

@@ -23,13 +23,14 @@ from jinja2 import Environment, FileSystemLoader, select_autoescape
 
 from datasets.names import NAME_PATTERN
 from services.api import charts
-from services.api.deps import CatalogDep, JobId, SchedulerDep, SettingsDep, StoreDep, calling_token, read_scope, reading
+from services.api.deps import CatalogDep, JobId, SchedulerDep, SettingsDep, StoreDep, calling_token, owns, read_scope, reading
 from services.api.schemas import AnalysisRequest, EvaluationRequest, RolloutRequest, ScheduleRequest
 from services.errors import NotFound
 from services.policy_factory import DT, RANDOM
 from services.store import ACTIVE  # a page showing a job in one of these states refreshes itself (app.js: data-poll)
 from training.action_structure import cached_analysis
 from workers.policy_knobs import INFERENCE_MODES
+from workers.replay import MEDIA_TYPES
 
 HERE = FilePath(__file__).resolve().parents[1]
 TEMPLATES = Environment(loader=FileSystemLoader(HERE / "templates"), autoescape=select_autoescape(["html"]))
@@ -47,8 +48,8 @@ class Viewer(NamedTuple):
         return self.scope == "write"
 
     def may_change(self, owner: str | None) -> bool:
-        """Cancel, continue or delete a job or schedule: its submitter's token only (``deps.check_owner``)."""
-        return self.can_write and owner in (None, self.token)
+        """Cancel, continue or delete a job or schedule: its submitter's token only, as the API checks it."""
+        return self.can_write and owns(owner, self.token)
 
 
 async def _viewer(scope: Scope, token: Annotated[str, Depends(calling_token)]) -> Viewer:
@@ -163,7 +164,8 @@ def evaluation_fragment(job_id: JobId, viewer: ViewerDep, store: StoreDep) -> HT
     result = job["result"] or {}
     histogram = charts.histogram(result.get("returns", []), "per-episode returns", "return") if result else ""
     # a recording is a video (MP4) or, where no H.264 encoder was there, an animated GIF: shown as an image
-    replays = [(k, not name.endswith(".gif")) for k, name in enumerate(result.get("recordings") or [])]
+    replays = [(k, MEDIA_TYPES.get(FilePath(name).suffix, "").startswith("video/"))
+               for k, name in enumerate(result.get("recordings") or [])]
     return _page("evaluation.html", e=e, histogram=histogram, replays=replays,
                  may_change=viewer.may_change)
 
@@ -237,9 +239,12 @@ def schedules_fragment(viewer: ViewerDep, store: StoreDep, scheduler: SchedulerD
                        settings: SettingsDep) -> HTMLResponse:
     from services.api.routes.schedules import schedule_view
 
-    rows = [{**v, "next_text": _when(v["next_run"]), "created_text": _when(v["created"]), "last": v["runs"][0] if v["runs"] else None,
-             "every_text": _every(v["interval_s"]) if v.get("interval_s") else "", "owner": s["owner"]}
-            for s in store.schedules() for v in (schedule_view(store, scheduler, s),)]
+    rows = []
+    for s in store.schedules():
+        v = schedule_view(store, scheduler, s)
+        rows.append({**v, "next_text": _when(v["next_run"]), "created_text": _when(v["created"]),
+                     "last": v["runs"][0] if v["runs"] else None,
+                     "every_text": _every(v["interval_s"]) if v.get("interval_s") else "", "owner": s["owner"]})
     soon = time.time() + SCHEDULE_POLL_AHEAD_S
     active = any((r["last"] and r["last"]["state"] in ACTIVE) or (r["next_run"] is not None and r["next_run"] <= soon) for r in rows)
     return _page("schedules.html", schedules=rows, can_write=viewer.can_write, may_change=viewer.may_change,
