@@ -11,6 +11,7 @@ from fastapi.responses import FileResponse, Response
 from datasets.names import NAME_PATTERN
 from services.api.deps import CatalogDep, JobId, Read, StoreDep, errors, reading
 from services.errors import Conflict, NotFound
+from services.store import ACTIVE
 from workers.replay import MEDIA_TYPES
 
 router = APIRouter()
@@ -26,7 +27,7 @@ def evaluation_replay(job_id: JobId, k: Annotated[int, Path(ge=0, le=1000)], sto
         raise NotFound("no evaluation job with that id")
     names = (job["result"] or {}).get("recordings") or []
     if not names:
-        reason = "it has not finished" if job["state"] in ("queued", "running") else "submit it with record > 0"
+        reason = "it has not finished" if job["state"] in ACTIVE else "submit it with record > 0"
         raise NotFound(f"evaluation {job_id} has no recordings ({reason})")
     if k >= len(names):
         raise NotFound(f"evaluation {job_id} recorded episodes 0..{len(names) - 1}, not {k}")

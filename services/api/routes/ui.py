@@ -34,6 +34,7 @@ from workers.replay import MEDIA_TYPES
 
 HERE = FilePath(__file__).resolve().parents[1]
 TEMPLATES = Environment(loader=FileSystemLoader(HERE / "templates"), autoescape=select_autoescape(["html"]))
+TEMPLATES.globals["ACTIVE"] = ACTIVE  # a job in these states is cancelled, and its page refreshes itself
 Scope = Annotated[str, Depends(read_scope)]
 
 
