@@ -26,6 +26,9 @@ FROM ${BASE_IMAGE}
 # torch comes from the PyTorch index (CPU wheels by default), pinned like constraints-cpu.txt.
 ARG TORCH_VERSION=2.13.0
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+# Ray, pinned like constraints-cpu.txt and the KubeRay manifests' rayVersion: every node of a
+# cluster and the Ray client in the API pod must run the same Ray.
+ARG RAY_VERSION=2.61.0
 # Extra pip packages baked in, e.g. "boto3" for a cluster-launcher head on AWS (its autoscaler
 # launches instances with boto3) -- so nothing is pip-installed when a node starts.
 ARG EXTRA_PACKAGES=""
@@ -55,23 +58,27 @@ RUN pip install --upgrade pip "setuptools>=68" wheel \
 
 WORKDIR /opt/corridor
 
-# Dependencies first, against empty packages, so this layer is rebuilt only when pyproject.toml
-# changes. The constraint keeps the torch installed above (2.13.0+cpu satisfies ==2.13.0).
+# Dependencies first, against empty packages (every package of pyproject.toml's
+# [tool.setuptools.packages.find] include), so this layer is rebuilt only when pyproject.toml
+# changes. The constraints keep the torch installed above (2.13.0+cpu satisfies ==2.13.0) and pin Ray.
 COPY pyproject.toml README.md ./
 RUN set -eux; \
-    for p in datasets workers training services; do mkdir -p "$p" && touch "$p/__init__.py"; done; \
-    echo "torch==${TORCH_VERSION}" > /tmp/torch-pin.txt; \
-    pip install -c /tmp/torch-pin.txt . ${EXTRA_PACKAGES}; \
+    for p in datasets hardware workers training services experiments; do mkdir -p "$p" && touch "$p/__init__.py"; done; \
+    echo "torch==${TORCH_VERSION}" > /tmp/pins.txt; \
+    echo "ray==${RAY_VERSION}" >> /tmp/pins.txt; \
+    pip install -c /tmp/pins.txt . ${EXTRA_PACKAGES}; \
     pip uninstall -y corridor; \
-    rm -rf datasets workers training services build *.egg-info
+    rm -rf datasets hardware workers training services experiments build *.egg-info
 
 # The project itself (a regular, non-editable install into /opt/venv).
 COPY datasets ./datasets
+COPY hardware ./hardware
 COPY workers ./workers
 COPY training ./training
 COPY services ./services
+COPY experiments ./experiments
 RUN pip install --no-deps --no-build-isolation . \
- && rm -rf build *.egg-info /tmp/torch-pin.txt \
+ && rm -rf build *.egg-info /tmp/pins.txt \
  && corridor --help >/dev/null
 
 # The committed APPO expert, needed at run time (`corridor rollout --policy deadly-corridor-appo`).

@@ -10,7 +10,7 @@
 # counts. The head's autoscaler starts EC2 instances with boto3, so build the image with
 #   --build-arg EXTRA_PACKAGES=boto3
 # (nothing is pip-installed when a node starts). The machine running `ray up` needs
-# `pip install "ray[default]" boto3` and AWS credentials.
+# `pip install "ray[default]==2.61.0" boto3` (the image's Ray) and AWS credentials.
 
 cluster_name: corridor
 

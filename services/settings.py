@@ -20,6 +20,8 @@ from services import limits
 
 Scope = Literal["read", "write"]
 SECRET_SETTINGS = frozenset({"tokens"})  # never echoed in an error
+# every placeholder token of deploy/k8s/examples starts with it; the server refuses such a token
+PLACEHOLDER_TOKEN_PREFIX = "replace-me"
 
 
 class Settings(BaseSettings):
@@ -86,8 +88,11 @@ class Settings(BaseSettings):
 
     @field_validator("tokens")
     @classmethod
-    def _tokens_long_enough(cls, tokens: dict[str, Scope]) -> dict[str, Scope]:
+    def _tokens_real_and_long_enough(cls, tokens: dict[str, Scope]) -> dict[str, Scope]:
         for token in tokens:
+            if token.lower().startswith(PLACEHOLDER_TOKEN_PREFIX):
+                raise ValueError(f"a token starts with {PLACEHOLDER_TOKEN_PREFIX!r}, an example's placeholder: replace it "
+                                 f"with a random token of your own (e.g. openssl rand -hex 24)")
             if len(token) < 16:
                 raise ValueError("every token must have at least 16 characters")
         return tokens

@@ -8,6 +8,8 @@
 # Bearer tokens come from the Secret corridor-api-tokens, key "tokens" (a JSON object
 # token -> "read" | "write"); create it before applying this file (see deploy/README.md or
 # deploy/k8s/examples/secret-tokens.yaml).
+# Ray's cluster token comes from the Secret corridor-ray-auth-token, key "token", as RAY_AUTH_TOKEN
+# (deploy/k8s/examples/secret-ray-auth-token.yaml), the same Secret every Ray pod reads.
 #
 # EDIT: image, resources.
 apiVersion: apps/v1
@@ -69,6 +71,12 @@ spec:
                 secretKeyRef:
                   name: corridor-api-tokens
                   key: tokens
+            # Ray's cluster token: the Ray client sends it to the head (deploy/k8s/examples/secret-ray-auth-token.yaml).
+            - name: RAY_AUTH_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: corridor-ray-auth-token
+                  key: token
           resources:
             requests:
               cpu: 500m

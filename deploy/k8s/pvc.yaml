@@ -1,10 +1,14 @@
 # Shared storage for datasets and models, mounted at /data in every Ray pod and in the API pod.
 #
 # ReadWriteMany because several pods write into the same dataset at once: every rollout actor
-# writes its own shards and the coordinator (RayJob driver on the Ray head, or the API server
-# through the Ray client) writes the manifest. Layout under /data (CORRIDOR_HOME):
+# writes its own shards and the coordinator writes the manifest -- a RayJob's coordinator is its
+# driver, on the Ray head; the API server's is the job's own Ray actor (services/jobs.py, 0 CPUs),
+# which can land on any Ray node, the head included, not in the API pod. Layout under /data
+# (CORRIDOR_HOME):
 #   /data/datasets/NAME   corridor rollout --out
-#   /data/models/NAME     corridor train --out
+#   /data/runs/NAME       corridor train --out (a RayJob's run; then `corridor models import`)
+#   /data/models/NAME     the server's models: its trainings, and runs imported with
+#                         `corridor models import /data/runs/NAME --name NAME --home /data`
 #   /data/corridor.db     the API server's SQLite database (one writer: the single API replica)
 #
 # EDIT: storageClassName -- a class that supports ReadWriteMany (NFS, CephFS, the EFS CSI driver,

@@ -1,10 +1,14 @@
 # The long-lived Ray cluster "corridor" (KubeRay RayCluster, ray.io/v1).
 #
-# - head: GCS, dashboard/job server (8265), Ray client server (10001). num-cpus "0": no rollout
-#   actor is scheduled here; drivers run here (RayJob entrypoints) or in the API pod (Ray client).
+# - head: GCS, dashboard/job server (8265), Ray client server (10001). num-cpus "0": no actor that
+#   asks for a CPU (no rollout actor) is scheduled here; drivers run here (RayJob entrypoints, and
+#   the Ray client's server-side driver of the API pod), and so may the API server's job actors:
+#   services/jobs.py starts them with num_cpus 0, so they land on any node, this head included.
 # - workerGroupSpecs "cpu": rollout actors (ViZDoom + batched policy inference on CPU); the
 #   in-tree autoscaler moves it between minReplicas and maxReplicas.
 # - every pod mounts the shared claim corridor-data (deploy/k8s/pvc.yaml) at /data.
+# - every pod has RAY_AUTH_TOKEN from the Secret corridor-ray-auth-token (Ray's token
+#   authentication; deploy/k8s/examples/secret-ray-auth-token.yaml): create it before this file.
 #
 # KubeRay names the head Service "<metadata.name>-head-svc": here corridor-head-svc, which
 # deploy/k8s/api.yaml reaches at ray://corridor-head-svc:10001 and deploy/k8s/rayjob-rollout.yaml
@@ -15,8 +19,9 @@
 # nodes beyond what is there: raise replicas (or minReplicas) to the capacity a large rollout
 # should use; the autoscaler removes idle workers again after idleTimeoutSeconds.
 #
-# EDIT: image (the image built from deploy/Dockerfile, pushed to your registry), rayVersion (the
-# ray inside it: docker run --rm IMAGE ray --version), resources, replica bounds.
+# EDIT: image (the image built from deploy/Dockerfile, pushed to your registry), resources, replica
+# bounds. rayVersion is the Ray the image pins (RAY_VERSION in deploy/Dockerfile, as in
+# constraints-cpu.txt; tests/deploy checks they agree): change them together.
 apiVersion: ray.io/v1
 kind: RayCluster
 metadata:
@@ -73,6 +78,12 @@ spec:
             env:
               - name: CORRIDOR_HOME
                 value: /data
+              # Ray's cluster token (the Secret of deploy/k8s/examples/secret-ray-auth-token.yaml)
+              - name: RAY_AUTH_TOKEN
+                valueFrom:
+                  secretKeyRef:
+                    name: corridor-ray-auth-token
+                    key: token
             resources:
               requests:
                 cpu: "2"
@@ -121,6 +132,11 @@ spec:
               env:
                 - name: CORRIDOR_HOME
                   value: /data
+                - name: RAY_AUTH_TOKEN
+                  valueFrom:
+                    secretKeyRef:
+                      name: corridor-ray-auth-token
+                      key: token
               # 4 CPUs: four rollout actors (one CPU each) per pod.
               resources:
                 requests:

@@ -11,10 +11,19 @@
 #
 # The data is read from, and the run written to, the shared claim corridor-data
 # (deploy/k8s/pvc.yaml) at /data; --data is the dataset deploy/k8s/rayjob-rollout.yaml writes.
+# --out is a run folder under /data/runs, not the server's /data/models (its catalog lists only
+# models that have a card.json, and `corridor models import` refuses a model whose folder exists).
+# Once the job has succeeded, the server serves the run after
+#   kubectl exec deploy/corridor-api -- corridor models import /data/runs/msat-standard-s0 \
+#     --name msat-standard-s0 --home /data
+#
+# Every pod of its cluster, and the submitter pod (`ray job submit`, given as submitterPodTemplate
+# for this alone), gets Ray's cluster token RAY_AUTH_TOKEN from the Secret corridor-ray-auth-token.
 #
 # Head and worker use the same image: every node of one Ray cluster must run the same Ray and
 # Python. EDIT: image (built from deploy/Dockerfile with CUDA torch wheels, see deploy/README.md),
-# rayVersion, --out (a new run directory), the GPU node's toleration/nodeSelector.
+# --out (a new run directory), the GPU node's toleration/nodeSelector. rayVersion is the Ray the
+# image pins (RAY_VERSION in deploy/Dockerfile, as in constraints-cpu.txt).
 apiVersion: ray.io/v1
 kind: RayJob
 metadata:
@@ -25,7 +34,7 @@ metadata:
 spec:
   submissionMode: K8sJobMode
   entrypoint: >-
-    corridor train --data /data/datasets/expert-100k --out /data/models/msat-standard-s0
+    corridor train --data /data/datasets/expert-100k --out /data/runs/msat-standard-s0
     --variant msat --pe standard --preset thesis --seed 0
   entrypointNumGpus: 1
   entrypointNumCpus: 4
@@ -35,6 +44,37 @@ spec:
   backoffLimit: 0
   # Give up after 24 hours.
   activeDeadlineSeconds: 86400
+  submitterPodTemplate:
+    metadata:
+      labels:
+        app.kubernetes.io/name: corridor
+        app.kubernetes.io/component: training-submitter
+    spec:
+      restartPolicy: Never
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+      containers:
+        - name: ray-job-submitter
+          image: registry.example.com/corridor:cuda
+          imagePullPolicy: IfNotPresent
+          env:
+            - name: RAY_AUTH_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: corridor-ray-auth-token
+                  key: token
+          # what KubeRay gives its default submitter
+          resources:
+            requests:
+              cpu: 500m
+              memory: 200Mi
+            limits:
+              cpu: "1"
+              memory: 1Gi
+          securityContext:
+            allowPrivilegeEscalation: false
   rayClusterSpec:
     rayVersion: "2.61.0"
     headGroupSpec:
@@ -57,6 +97,12 @@ spec:
             - name: ray-head
               image: registry.example.com/corridor:cuda
               imagePullPolicy: IfNotPresent
+              env:
+                - name: RAY_AUTH_TOKEN
+                  valueFrom:
+                    secretKeyRef:
+                      name: corridor-ray-auth-token
+                      key: token
               ports:
                 - name: gcs-server
                   containerPort: 6379
@@ -114,6 +160,12 @@ spec:
               - name: ray-worker
                 image: registry.example.com/corridor:cuda
                 imagePullPolicy: IfNotPresent
+                env:
+                  - name: RAY_AUTH_TOKEN
+                    valueFrom:
+                      secretKeyRef:
+                        name: corridor-ray-auth-token
+                        key: token
                 resources:
                   requests:
                     cpu: "8"

@@ -33,6 +33,10 @@ BUILTIN_KINDS = {"Deployment", "Service", "PersistentVolumeClaim", "Secret"}
 RAY_KINDS = {"RayCluster", "RayJob"}
 RAY_CLIENT_PORT = 10001
 DATA_MOUNT = "/data"
+# Ray's cluster token: every pod template reads RAY_AUTH_TOKEN from this Secret's key
+RAY_TOKEN_SECRET, RAY_TOKEN_KEY = "corridor-ray-auth-token", "token"
+# environment variables of the API pod that are not settings of the server (Ray reads them)
+RAY_ENV = {"RAY_AUTH_TOKEN"}
 
 
 # ----------------------------------------------------------------------------- loading
@@ -105,6 +109,24 @@ def pod_specs() -> list[tuple[str, dict]]:
     pods = [(f"{where} group {name}", group["template"]["spec"]) for where, spec in cluster_specs() for name, group in groups(spec)]
     pods.append(("Deployment/" + api_deployment()["metadata"]["name"], api_deployment()["spec"]["template"]["spec"]))
     return pods
+
+
+def submitter_templates() -> list[tuple[str, dict]]:
+    """Each RayJob's submitterPodTemplate (the pod that runs `ray job submit`), where it has one."""
+    return [(f"RayJob/{doc['metadata']['name']} submitter", doc["spec"]["submitterPodTemplate"])
+            for _, doc in k8s_docs() if doc.get("kind") == "RayJob" and "submitterPodTemplate" in doc["spec"]]
+
+
+def pod_specs_in(node, where: str = "") -> list[tuple[str, dict]]:
+    """Every pod spec (a mapping with ``containers``) anywhere inside a manifest, with its path:
+    found by walking the document, so a pod template added later is found too."""
+    if isinstance(node, dict):
+        if isinstance(node.get("containers"), list):
+            return [(where, node)]
+        return [found for key, value in node.items() for found in pod_specs_in(value, f"{where}.{key}")]
+    if isinstance(node, list):
+        return [found for i, value in enumerate(node) for found in pod_specs_in(value, f"{where}[{i}]")]
+    return []
 
 
 def quantity_bytes(value) -> float:
@@ -257,14 +279,13 @@ def test_builtin_kinds_validate_against_kubernetes_schema(item):
 def test_ray_pod_templates_validate_against_kubernetes_schema():
     import kubernetes_validate
 
-    for where, spec in cluster_specs():
-        for name, group in groups(spec):
-            wrapped = {"apiVersion": "v1", "kind": "PodTemplate", "metadata": {"name": f"{name}-template"},
-                       "template": group["template"]}
-            try:
-                kubernetes_validate.validate(wrapped, K8S_VERSION, strict=True)
-            except kubernetes_validate.ValidationError as exc:
-                pytest.fail(f"{where} group {name}: pod template at {'.'.join(map(str, exc.path))}: {exc.message}")
+    templates = [(f"{where} group {name}", group["template"]) for where, spec in cluster_specs() for name, group in groups(spec)]
+    for where, template in templates + submitter_templates():
+        wrapped = {"apiVersion": "v1", "kind": "PodTemplate", "metadata": {"name": "template"}, "template": template}
+        try:
+            kubernetes_validate.validate(wrapped, K8S_VERSION, strict=True)
+        except kubernetes_validate.ValidationError as exc:
+            pytest.fail(f"{where}: pod template at {'.'.join(map(str, exc.path))}: {exc.message}")
 
 
 def test_the_validator_rejects_an_unknown_field():
@@ -346,7 +367,7 @@ def test_every_pod_mounts_the_shared_claim_at_data():
 
 def test_pods_run_as_the_image_user():
     uid, gid = dockerfile_user()
-    for where, pod in pod_specs():
+    for where, pod in pod_specs() + [(where, template["spec"]) for where, template in submitter_templates()]:
         ctx = pod.get("securityContext", {})
         assert ctx.get("runAsNonRoot") is True, f"{where}: securityContext.runAsNonRoot must be true"
         assert ctx.get("runAsUser") == uid and ctx.get("runAsGroup") == gid, (
@@ -354,6 +375,30 @@ def test_pods_run_as_the_image_user():
         for c in pod["containers"]:
             assert c.get("securityContext", {}).get("allowPrivilegeEscalation") is False, (
                 f"{where} container {c['name']}: allowPrivilegeEscalation must be false")
+
+
+def test_every_pod_has_the_ray_token_from_its_secret():
+    """Ray 2.61's token authentication guards a real cluster: every pod template of every manifest
+    (Ray heads and workers, the RayJobs' submitters, the API pod) reads RAY_AUTH_TOKEN from one
+    Secret, and each RayJob names its submitter pod (KubeRay's default submitter has no token)."""
+    from services.settings import PLACEHOLDER_TOKEN_PREFIX
+
+    for _, doc in k8s_docs():
+        if doc["kind"] == "RayJob" and doc["spec"].get("submissionMode", "K8sJobMode") == "K8sJobMode":
+            assert "submitterPodTemplate" in doc["spec"], (
+                f"RayJob/{doc['metadata']['name']}: no submitterPodTemplate, so its `ray job submit` pod has no RAY_AUTH_TOKEN")
+    pods = [(f"{doc['kind']}/{doc['metadata']['name']}{where}", pod) for _, doc in k8s_docs() for where, pod in pod_specs_in(doc)]
+    assert len(pods) >= len(pod_specs()) + len(submitter_templates()), "the walk missed pod templates"
+    for where, pod in pods:
+        for c in pod["containers"]:
+            env = env_of(c).get("RAY_AUTH_TOKEN")
+            assert env, f"{where} container {c['name']}: no RAY_AUTH_TOKEN"
+            assert "value" not in env, f"{where} container {c['name']}: the Ray token must not be written into the manifest"
+            assert env["valueFrom"]["secretKeyRef"] == {"name": RAY_TOKEN_SECRET, "key": RAY_TOKEN_KEY}, (
+                f"{where} container {c['name']}: RAY_AUTH_TOKEN is not Secret {RAY_TOKEN_SECRET} key {RAY_TOKEN_KEY}")
+    example = the("Secret", RAY_TOKEN_SECRET)
+    assert example["stringData"][RAY_TOKEN_KEY].startswith(PLACEHOLDER_TOKEN_PREFIX), (
+        f"the example Ray token is a placeholder: it starts with {PLACEHOLDER_TOKEN_PREFIX!r} as the others do")
 
 
 def entrypoint(job: dict) -> list[str]:
@@ -403,7 +448,13 @@ def test_training_job_gets_a_gpu():
                   if int(w["template"]["spec"]["containers"][0]["resources"].get("limits", {}).get("nvidia.com/gpu", 0)) >= 1]
     assert gpu_groups, "no worker group has an nvidia.com/gpu limit"
     _, params = parse_corridor(entrypoint(job))
-    assert str(params["out"]).startswith(f"{DATA_MOUNT}/models/"), f"--out {params['out']} is not under /data/models"
+    # a run folder, not the server's models/ (its catalog lists only folders with a card.json, and
+    # `corridor models import` refuses a model folder that exists): the deploy README imports it
+    assert str(params["out"]).startswith(f"{DATA_MOUNT}/runs/"), f"--out {params['out']} is not under /data/runs"
+    imports = [parse_corridor(argv)[1] for argv in corridor_commands_in((DEPLOY / "README.md").read_text())
+               if argv[1:3] == ["models", "import"]]
+    assert any(str(i["run"]) == str(params["out"]) and str(i["home"]) == DATA_MOUNT and i["name"] == Path(params["out"]).name
+               for i in imports), f"deploy/README.md shows no `corridor models import {params['out']} --name ... --home /data`"
     _, rollout = parse_corridor(entrypoint(rayjob("rollout")))
     assert params["data"] == rollout["out"], "the training example should train on the dataset the rollout example writes"
     from training.config import preset_config
@@ -439,7 +490,7 @@ def env_of(container: dict) -> dict[str, dict]:
 
 
 def test_api_env_names_are_documented_settings():
-    names = set(env_of(api_container()))
+    names = set(env_of(api_container())) - RAY_ENV
     assert names, "the API container sets no environment"
     assert all(n.startswith("CORRIDOR_") for n in names), f"not CORRIDOR_ settings: {sorted(n for n in names if not n.startswith('CORRIDOR_'))}"
     documented = readme_settings()
@@ -472,7 +523,7 @@ def test_the_command_scanner_finds_continued_quoted_and_inline_commands():
 
 def test_env_names_are_settings_fields():
     fields = settings_env_names()
-    names = set(env_of(api_container())) | {k for k in dockerfile_env() if k.startswith("CORRIDOR_")}
+    names = (set(env_of(api_container())) - RAY_ENV) | {k for k in dockerfile_env() if k.startswith("CORRIDOR_")}
     assert names <= fields, f"not fields of services.settings.Settings: {sorted(names - fields)}"
 
 
@@ -490,15 +541,29 @@ def test_api_env_values():
     assert port in {p["containerPort"] for p in api_container()["ports"]}
 
 
-def test_example_tokens_have_the_settings_shape():
-    from services.settings import Settings
+def test_example_tokens_have_the_settings_shape_and_the_server_refuses_them(monkeypatch):
+    from pydantic import TypeAdapter
 
-    secret = the("Secret")
-    tokens = json.loads(secret["stringData"]["tokens"])
+    from services.settings import PLACEHOLDER_TOKEN_PREFIX, Settings, load_settings
+
+    ref = env_of(api_container())["CORRIDOR_TOKENS"]["valueFrom"]["secretKeyRef"]
+    text = the("Secret", ref["name"])["stringData"][ref["key"]]
+    tokens = json.loads(text)
     assert isinstance(tokens, dict) and tokens
-    assert set(tokens.values()) <= {"read", "write"}
+    # the structure of the setting (token -> "read" | "write"), as the server's settings declare it
+    assert TypeAdapter(Settings.model_fields["tokens"].annotation).validate_python(tokens) == tokens
     assert all(len(t) >= 16 for t in tokens), "tokens need at least 16 characters"
-    assert Settings(tokens=tokens).tokens == tokens  # what the server's own settings take
+    # placeholders, all with the one prefix, which the server refuses: one line naming the setting, no token in it
+    assert all(t.startswith(PLACEHOLDER_TOKEN_PREFIX) for t in tokens), f"a placeholder does not start with {PLACEHOLDER_TOKEN_PREFIX!r}"
+    # with the placeholder replaced, the same tokens are taken
+    replaced = {"0" * len(PLACEHOLDER_TOKEN_PREFIX) + t[len(PLACEHOLDER_TOKEN_PREFIX):]: scope for t, scope in tokens.items()}
+    assert Settings(tokens=replaced).tokens == replaced
+    monkeypatch.setenv("CORRIDOR_TOKENS", text)
+    with pytest.raises(ValueError) as refused:
+        load_settings()
+    message = str(refused.value)
+    assert message.startswith("bad settings: CORRIDOR_TOKENS: ") and "replace it" in message and "\n" not in message, message
+    assert not any(t in message for t in tokens), "the refusal echoes a token"
 
 
 def test_api_pod_hardening():
@@ -641,10 +706,50 @@ def test_dockerfile_copy_sources_exist_and_are_not_ignored():
                     assert rel in context, f"COPY {source}: {rel} is excluded by deploy/Dockerfile.dockerignore"
 
 
+def pyproject_packages() -> list[str]:
+    """The top-level packages that pyproject.toml's [tool.setuptools.packages.find] include installs."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+
+    include = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    packages = []
+    for pattern in include:
+        name = pattern.removesuffix("*")
+        assert re.fullmatch(r"[a-z_]+", name), f"packages.find include {pattern!r}: expected NAME* (a top-level package and its subpackages)"
+        assert (REPO / name / "__init__.py").is_file(), f"packages.find include {pattern!r}: {name}/ is not a package"
+        packages.append(name)
+    return packages
+
+
+def test_package_data_globs_match_files():
+    """What the image's non-editable install carries besides modules: every package-data glob of
+    pyproject.toml names files that exist (one that matches nothing hides a missing file)."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+
+    data = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"].get("package-data", {})
+    for package, patterns in data.items():
+        assert package in pyproject_packages(), f"package-data {package}: not a package pyproject.toml installs"
+        for pattern in patterns:
+            assert any(p.is_file() for p in (REPO / package).glob(pattern)), f"package-data {package}: {pattern!r} matches no file"
+
+
 def test_dockerfile_copies_the_project_and_the_expert():
     sources = {s.rstrip("/") for srcs, _ in copies() for s in srcs}
-    for needed in ("pyproject.toml", "datasets", "workers", "training", "services", "models/policies"):
+    packages = pyproject_packages()
+    for needed in ("pyproject.toml", *packages, "models/policies"):
         assert needed in sources, f"the image does not COPY {needed}"
+    # the dependency layer installs against an empty placeholder of every package, then removes them
+    (placeholder,) = [run for run in instruction("RUN") if '__init__.py"' in run and "touch" in run]
+    loop = re.search(r"for p in ([^;]+); do", placeholder)
+    assert loop and sorted(loop.group(1).split()) == sorted(packages), (
+        f"the placeholder step makes {loop.group(1).split() if loop else None}, pyproject.toml installs {packages}")
+    removed = re.search(r"rm -rf ([^;&]+)", placeholder)
+    assert removed and set(packages) <= set(removed.group(1).split()), "the placeholder step leaves a placeholder package behind"
     (registry_dest,) = [dest for srcs, dest in copies() if "models/policies" in {s.rstrip("/") for s in srcs}]
     assert dockerfile_env().get("CORRIDOR_POLICY_REGISTRY") == registry_dest.rstrip("/"), (
         "CORRIDOR_POLICY_REGISTRY must point at where models/policies is copied (the install is not editable)")
@@ -671,13 +776,54 @@ def test_dockerfile_base_image_and_torch():
     assert any(a.split("=")[0] == "BASE_IMAGE" for a in before), "declare ARG BASE_IMAGE before FROM"
     assert args.get("BASE_IMAGE"), "ARG BASE_IMAGE needs a (CPU) default"
     assert re.search(r"\$\{?BASE_IMAGE\}?", instruction("FROM")[0]), "FROM does not use BASE_IMAGE"
-    pins = dict(line.split("==") for line in (REPO / "constraints-cpu.txt").read_text().splitlines()
-                if "==" in line and not line.startswith("#"))
+    pins = constraint_pins()
     assert args.get("TORCH_VERSION") == pins["torch"], f"TORCH_VERSION {args.get('TORCH_VERSION')} != constraints-cpu.txt's {pins['torch']}"
     assert args.get("TORCH_INDEX_URL") == "https://download.pytorch.org/whl/cpu", "the default build takes torch's CPU wheels"
     runs = " ".join(instruction("RUN"))
     assert re.search(r"--index-url\s+\"?\$\{?TORCH_INDEX_URL\}?", runs) and re.search(r"torch==\$\{?TORCH_VERSION\}?", runs), (
         "no RUN installs torch==${TORCH_VERSION} from ${TORCH_INDEX_URL}")
+
+
+def constraint_pins() -> dict[str, str]:
+    """name -> version of each `name==version` line of constraints-cpu.txt."""
+    lines = (REPO / "constraints-cpu.txt").read_text().splitlines()
+    return dict(line.strip().split("==") for line in lines if "==" in line and not line.startswith("#"))
+
+
+def ray_version_of_image(image: str) -> str | None:
+    """The Ray version an image reference carries, if any: the tag of a `.../ray` image
+    (rayproject/ray:2.61.0-py311) or a `ray2.61.0` / `ray-2.61.0` part of any tag."""
+    repository, _, tag = image.rpartition(":") if ":" in image.rsplit("/", 1)[-1] else (image, "", "")
+    found = (re.match(r"(\d+\.\d+\.\d+)", tag) if repository.rsplit("/", 1)[-1] == "ray"
+             else re.search(r"ray-?(\d+\.\d+\.\d+)", tag))
+    return found.group(1) if found else None
+
+
+def test_ray_version_of_image_reads_the_tags_that_carry_one():
+    assert ray_version_of_image("rayproject/ray:2.60.0-py311-cpu") == "2.60.0"
+    assert ray_version_of_image("registry.example.com:5000/corridor:cuda-ray2.59.1") == "2.59.1"
+    assert ray_version_of_image("registry.example.com/corridor:cpu") is None
+    assert ray_version_of_image("registry.example.com:5000/corridor") is None
+
+
+def test_ray_is_pinned_alike_in_the_constraints_the_image_and_every_manifest():
+    """One Ray everywhere: constraints-cpu.txt, the image's RAY_VERSION (installed as a constraint),
+    every RayCluster spec's rayVersion and every image tag that names a Ray version."""
+    ray = constraint_pins().get("ray")
+    assert ray, "constraints-cpu.txt does not pin ray"
+    assert dockerfile_args().get("RAY_VERSION") == ray, f"RAY_VERSION {dockerfile_args().get('RAY_VERSION')} != constraints-cpu.txt's {ray}"
+    (deps,) = [run for run in instruction("RUN") if re.search(r"pip install -c \S+ \.", run)]
+    pin_file = re.search(r"pip install -c (\S+) \.", deps).group(1)
+    assert re.search(rf"ray==\$\{{?RAY_VERSION\}}?\"? >>? {re.escape(pin_file)}", deps), (
+        f"the dependency install's constraints {pin_file} do not pin ray==${{RAY_VERSION}}")
+    for where, spec in cluster_specs():
+        assert spec["rayVersion"] == ray, f"{where}: rayVersion {spec['rayVersion']} != the image's Ray {ray}"
+    images = {c["image"] for _, doc in k8s_docs() for _, pod in pod_specs_in(doc) for c in pod["containers"]}
+    (launcher,) = load_docs(LAUNCHER)
+    images |= {launcher["docker"]["image"]} | {node.get("docker", {}).get("worker_image") for node in
+                                                launcher["available_node_types"].values()} - {None}
+    for image in sorted(images):
+        assert ray_version_of_image(image) in (None, ray), f"image {image} names Ray {ray_version_of_image(image)}, not {ray}"
 
 
 def test_dockerfile_runtime_settings():

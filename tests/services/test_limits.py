@@ -150,3 +150,48 @@ def test_the_machine_based_defaults_fit_the_machine_and_evaluations_fit_the_requ
     assert (settings.max_rollout_workers, settings.max_envs_per_request) == (workers, envs)
     with pytest.raises(ValidationError, match="eval_workers 5 is more than max_envs_per_request 4"):
         Settings(eval_workers=5, max_envs_per_request=4)
+
+
+def test_cgroup_v2_limits_are_read_from_their_files(tmp_path):
+    """cpu.max and memory.max as the kernel writes them, in a cgroup root of our own: a quota rounds
+    up to whole cores, "max" is no limit, a missing or malformed file is no limit, and the tightest
+    of the process's cgroup and its parents binds."""
+    from services import limits
+
+    assert limits.cgroup_cpu_limit(tmp_path) is None and limits.cgroup_memory_limit_mb(tmp_path) is None  # no files
+    (tmp_path / "cpu.max").write_text("max 100000\n")
+    (tmp_path / "memory.max").write_text("max\n")
+    assert limits.cgroup_cpu_limit(tmp_path) is None and limits.cgroup_memory_limit_mb(tmp_path) is None
+    (tmp_path / "cpu.max").write_text("150000 100000\n")  # 1.5 cores
+    (tmp_path / "memory.max").write_text(f"{3 * 2**30}\n")
+    assert limits.cgroup_cpu_limit(tmp_path) == 2 and limits.cgroup_memory_limit_mb(tmp_path) == 3072
+    (tmp_path / "cpu.max").write_text("50000 100000\n")  # half a core still runs on one
+    assert limits.cgroup_cpu_limit(tmp_path) == 1
+    (tmp_path / "cpu.max").write_text("garbage\n")
+    assert limits.cgroup_cpu_limit(tmp_path) is None
+    # this process's own cgroup below the root (from /proc/self/cgroup), with a tighter limit than the root's
+    own = next(line[3:] for line in open("/proc/self/cgroup").read().splitlines() if line.startswith("0::")).strip("/")
+    if own:
+        (tmp_path / own).mkdir(parents=True)
+        (tmp_path / own / "memory.max").write_text(f"{2**30}\n")
+        assert limits.cgroup_memory_limit_mb(tmp_path) == 1024
+    # the machine's cores and memory are the tighter of the machine's and the cgroup's
+    (tmp_path / "cpu.max").write_text("100000 100000\n")
+    assert limits.machine_cores(tmp_path) == 1
+    assert limits.machine_memory_mb(tmp_path) == min(limits.machine_memory_mb(tmp_path / "none"), 1024 if own else 3072)
+
+
+def test_without_a_cgroup_limit_the_machine_is_its_affinity_and_physical_memory(tmp_path):
+    """On this machine, with the real /sys/fs/cgroup: what the CPU affinity and physical memory give
+    when no cgroup v2 limit is there (as on this project's machines), else within the limit found."""
+    import os
+
+    from services import limits
+
+    affinity = len(os.sched_getaffinity(0))
+    physical = int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**20)
+    assert limits.machine_cores(tmp_path) == affinity and limits.machine_memory_mb(tmp_path) == physical  # an empty root
+    quota, memory = limits.cgroup_cpu_limit(), limits.cgroup_memory_limit_mb()
+    assert limits.machine_cores() == (affinity if quota is None else min(affinity, quota))
+    assert limits.machine_memory_mb() == (physical if memory is None else min(physical, memory))
+    assert sum(map(len, limits.inference_slots(1))) == limits.machine_cores()

@@ -5,6 +5,7 @@
 #   kubectl create secret generic corridor-api-tokens \
 #     --from-literal=tokens="{\"$(openssl rand -hex 24)\": \"write\", \"$(openssl rand -hex 24)\": \"read\"}"
 # "write" may submit jobs and schedules; "read" may read and run inference.
+# The server refuses a token that starts with "replace-me" (these placeholders) at start-up.
 apiVersion: v1
 kind: Secret
 metadata:
