@@ -23,6 +23,15 @@ SUPPORTED_VERSIONS = (1,)
 SHARD_NAME_RE = re.compile(r"^shard-[A-Za-z0-9_-]{1,64}\.h5$")
 
 
+def sha256_of(path: Path, block: int = 1 << 20) -> str:
+    """The SHA-256 a manifest records for a shard file."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(block):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def check_shard_name(name: str) -> str:
     """Shard names are plain file names inside the dataset directory, never paths."""
     if not SHARD_NAME_RE.match(name):

@@ -11,18 +11,24 @@ gzip-compressed because a reader of Minari's files loads only h5py's built-in fi
 are serialised in Minari's JSON form here, so this module needs neither minari nor gymnasium. The
 caller passes the environment's ``env_spec`` (gymnasium's ``EnvSpec.to_json()``; datasets does not
 know the environment's code), so ``recover_environment()`` can build it.
+
+The export is written into a temporary folder beside ``data`` and renamed into place when whole;
+a failed export removes it (and the folders it created), so it leaves nothing to refuse a rerun.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import re
+import shutil
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from datasets.errors import DatasetError
+from datasets.errors import DatasetExists
 from datasets.reader import TrajectoryDataset
 from datasets.schema import ACTION_NVEC, OBS_CHUNK_FRAMES, OBS_SHAPE
 
@@ -47,20 +53,42 @@ def _tuple_json() -> dict:
     }
 
 
-def export_minari(dataset: TrajectoryDataset, root: Path | str, dataset_id: str, *, env_spec: str | None = None,
-                  gzip_level: int = 1) -> Path:
-    """Write ``dataset`` under ``root/dataset_id/data``; returns that data directory.
-
-    ``env_spec``: the JSON of the gymnasium ``EnvSpec`` that made the data (Minari's ``env_spec``)."""
+def minari_data_dir(root: Path | str, dataset_id: str) -> Path:
+    """The folder ``dataset_id`` is exported to under ``root``. ValueError for an id not of Minari's
+    form (never a path), DatasetExists if that folder is there already."""
     if not DATASET_ID_RE.match(dataset_id):
-        raise DatasetError(
+        raise ValueError(
             f"invalid Minari dataset id {dataset_id!r}: expected '[namespace/]name-v<version>' "
             "in lower-case letters, digits, '_' and '-'"
         )
     data_dir = Path(root) / dataset_id / "data"
     if data_dir.exists():
-        raise DatasetError(f"{data_dir}: already exists; choose another dataset id or root")
-    data_dir.mkdir(parents=True)
+        raise DatasetExists(data_dir, "already exists; choose another dataset id or root")
+    return data_dir
+
+
+def export_minari(dataset: TrajectoryDataset, root: Path | str, dataset_id: str, *, env_spec: str | None = None,
+                  gzip_level: int = 1) -> Path:
+    """Write ``dataset`` under ``root/dataset_id/data``; returns that data directory.
+
+    ``env_spec``: the JSON of the gymnasium ``EnvSpec`` that made the data (Minari's ``env_spec``)."""
+    data_dir = minari_data_dir(root, dataset_id)
+    created = [p for p in (data_dir.parent, *data_dir.parent.parents) if not p.exists()]  # innermost first
+    tmp = data_dir.with_name(f".{data_dir.name}.{os.getpid()}.tmp")
+    try:
+        tmp.mkdir(parents=True)
+        _write(dataset, tmp, dataset_id, env_spec, gzip_level)
+        os.rename(tmp, data_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        for folder in created:
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
+    return data_dir
+
+
+def _write(dataset: TrajectoryDataset, data_dir: Path, dataset_id: str, env_spec: str | None, gzip_level: int) -> None:
     with h5py.File(data_dir / "main_data.hdf5", "w", track_order=True) as f:
         for i, ep in enumerate(dataset.iter_episodes()):
             g = f.create_group(f"episode_{i}")
@@ -92,4 +120,3 @@ def export_minari(dataset: TrajectoryDataset, root: Path | str, dataset_id: str,
         "corridor_provenance": {"source": dataset.directory.name, "manifest_sha256": dataset.manifest.sha256(), "env": dataset.manifest.env, "policy": dataset.manifest.policy},
     }
     (data_dir / "metadata.json").write_text(json.dumps(metadata))
-    return data_dir

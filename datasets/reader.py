@@ -2,7 +2,9 @@
 
 Only shards listed in the manifest are read; leftover temporary files are ignored. Every shard is
 opened with mode ``"r"``, so no reader ever modifies written data. A shard that is missing, the
-wrong size or not the HDF5 the manifest describes raises :class:`ShardError` naming it; with
+wrong size, of a newer format version, not the HDF5 the manifest describes, or whose episode table
+(equal-length columns, starts and lengths tiling the steps) does not describe its steps raises
+:class:`ShardError` naming it; recovery and ``verify`` open shards through the same check. With
 ``strict=False`` such shards are skipped (and listed in ``skipped``) and the others stay readable.
 ``verify_checksums=True`` also checks each shard's SHA-256 against the manifest when it is opened
 (it reads every byte once). An HDF5 error while reading data later (a shard altered in place, a
@@ -21,9 +23,8 @@ import hdf5plugin  # noqa: F401  (registers the compression filters for reading)
 import numpy as np
 
 from datasets.errors import ShardError
-from datasets.manifest import Manifest, ShardEntry
+from datasets.manifest import FORMAT_VERSION, Manifest, ShardEntry, sha256_of
 from datasets.schema import EPISODE_FIELDS, OPTIONAL_EPISODE_FIELDS, STEP_FIELDS, STEP_NBYTES
-from datasets.writer import sha256_of
 
 log = logging.getLogger(__name__)
 
@@ -51,17 +52,19 @@ class Episode:
 
 
 class _Shard:
-    """One open shard file and its episode table."""
+    """One open shard file and its episode table.
 
-    def __init__(self, path: Path, entry: ShardEntry, chunk_cache_mb: int, verify_checksum: bool = False):
+    ``entry`` None: a shard no manifest lists yet (one that recovery is to adopt), checked on its own."""
+
+    def __init__(self, path: Path, entry: ShardEntry | None, chunk_cache_mb: int, verify_checksum: bool = False):
         self.path = path
         self.entry = entry
         if not path.is_file():
-            raise ShardError(path, "missing: listed in the manifest but not on disk")
+            raise ShardError(path, "missing: listed in the manifest but not on disk" if entry else "missing")
         size = path.stat().st_size
-        if size != entry.bytes:
+        if entry is not None and size != entry.bytes:
             raise ShardError(path, f"truncated or altered: {size} bytes on disk, the manifest says {entry.bytes}")
-        if verify_checksum:
+        if verify_checksum and entry is not None:
             digest = sha256_of(path)
             if digest != entry.sha256:
                 raise ShardError(path, f"checksum mismatch: sha256 {digest[:16]}…, the manifest says {entry.sha256[:16]}… "
@@ -71,6 +74,7 @@ class _Shard:
         except OSError as exc:
             raise ShardError(path, f"not a readable HDF5 file ({exc})") from exc
         try:
+            self._check_version()
             self._check_schema()
             n_episodes = len(self.h5["episodes/id"])
             self.episodes = {name: self.h5["episodes"][name][()] if name in self.h5["episodes"] else
@@ -78,12 +82,19 @@ class _Shard:
                              for name in EPISODE_FIELDS if name != "final_obs"}
             self.episodes["policy_id"] = np.array([p.decode() if isinstance(p, bytes) else p for p in self.episodes["policy_id"]])
             self.reward = self.h5["steps/reward"][()]
+            self._check_episode_table()
         except ShardError:
             self.h5.close()
             raise
         except (OSError, KeyError, ValueError) as exc:
             self.h5.close()
             raise ShardError(path, f"unreadable contents ({exc})") from exc
+
+    def _check_version(self) -> None:
+        version = self.h5.attrs.get("format_version")
+        if version is not None and int(version) > FORMAT_VERSION:
+            raise ShardError(self.path, f"format version {int(version)} is newer than this corridor reads "
+                                        f"(version {FORMAT_VERSION}); read it with a newer corridor")
 
     def _check_schema(self) -> None:
         for group, fields in (("steps", STEP_FIELDS), ("episodes", EPISODE_FIELDS)):
@@ -103,10 +114,29 @@ class _Shard:
             if len(self.h5[f"steps/{name}"]) != n:
                 raise ShardError(self.path, f"schema: /steps/{name} has {len(self.h5[f'steps/{name}'])} rows, /steps/reward {n}")
         e = len(self.h5["episodes/id"])
-        if n != self.entry.steps or e != self.entry.episodes:
+        for name in EPISODE_FIELDS:
+            key = f"episodes/{name}"
+            if key in self.h5 and len(self.h5[key]) != e:
+                raise ShardError(self.path, f"episode table: /{key} has {len(self.h5[key])} rows, /episodes/id {e}")
+        if self.entry is not None and (n != self.entry.steps or e != self.entry.episodes):
             raise ShardError(
                 self.path, f"holds {n} steps / {e} episodes, the manifest says {self.entry.steps} / {self.entry.episodes}"
             )
+
+    def _check_episode_table(self) -> None:
+        """Episode i starts where episode i - 1 ends, and the episodes cover exactly the shard's steps."""
+        n = len(self.reward)
+        starts, lengths = self.episodes["start"], self.episodes["length"]
+        if (lengths <= 0).any():
+            i = int(np.flatnonzero(lengths <= 0)[0])
+            raise ShardError(self.path, f"episode table: episode {self.episodes['id'][i]} has length {lengths[i]}")
+        expected = np.cumsum(lengths) - lengths  # each episode starts where the ones before it end
+        if not np.array_equal(starts, expected):
+            i = int(np.flatnonzero(starts != expected)[0])
+            raise ShardError(self.path, f"episode table: episode {self.episodes['id'][i]} starts at step {starts[i]}, "
+                                        f"the lengths before it say {expected[i]}")
+        if int(lengths.sum()) != n:
+            raise ShardError(self.path, f"episode table: the episodes cover {int(lengths.sum())} steps, the shard holds {n}")
 
     def column(self, field: str, rows: slice | int = slice(None)) -> np.ndarray:
         """Rows of ``/steps/<field>`` (or ``/episodes/final_obs``); HDF5 errors become ShardError."""

@@ -7,7 +7,10 @@ Two window rules:
   ``i + K``, whichever is first, and start it ``K`` steps before that end. No padding, so a window
   may hold the tail of the previous episode; one timestep (the window's first) per window.
   Unlike the original, whose negative start silently produced a broken slice, a draw whose
-  window would start before step 0 is drawn again.
+  window would start before step 0 is refused and drawn again (in bounded time: see
+  ``_dt_atari_bounds``). The accepted draws are
+  ``i >= t``, ``t`` the last episode end before step ``K``; a dataset whose every draw is refused
+  (``t >= N - K``: e.g. episodes of 3 and 8 steps with ``K = 10``) is refused when the sampler is made.
 * ``episode`` never crosses an episode boundary: start at a uniformly drawn step, stop at ``K``
   steps or the episode's end, left-pad to ``K`` with ``mask`` False; per-step timesteps.
 
@@ -41,6 +44,26 @@ class WindowBatch:
     starts: np.ndarray  # (B,) int64, global index of each window's first real step
 
 
+DT_ATARI_ROUNDS = 64  # rounds of redraws before the rest of a batch is drawn among accepted draws only
+
+
+def first_accepted_draw(episode_ends: np.ndarray, context_len: int | np.ndarray) -> int | np.ndarray:
+    """The smallest dt-atari draw ``i`` whose window does not start before step 0.
+
+    A window ends at ``min(first episode end after i, i + K)`` and starts ``K`` before that: before
+    step 0 exactly when an episode ends after ``i`` but before step ``K``. So the refused draws are
+    those below the last episode end before ``K`` (0 when there is none). ``episode_ends`` sorted."""
+    before = np.searchsorted(episode_ends, context_len, side="left")  # how many episodes end before step K
+    return np.where(before > 0, episode_ends[np.maximum(before - 1, 0)], 0)
+
+
+def longest_dt_atari_context(dataset: TrajectoryDataset) -> int:
+    """The longest K for which some dt-atari draw in ``[0, N - K)`` is accepted (0: none)."""
+    ks = np.arange(1, dataset.num_steps)
+    usable = ks[first_accepted_draw(dataset.episode_ends, ks) < dataset.num_steps - ks]
+    return int(usable.max()) if len(usable) else 0
+
+
 class ContextWindowSampler:
     def __init__(
         self,
@@ -60,8 +83,14 @@ class ContextWindowSampler:
             raise DatasetError(
                 f"{dataset.directory}: {dataset.num_steps} steps is too few for windows of {context_len} steps"
             )
-        if mode == "dt-atari" and not (dataset.episode_ends >= context_len).any():
-            raise DatasetError(f"{dataset.directory}: no episode ends at or after step {context_len}")
+        self._first_draw = int(first_accepted_draw(dataset.episode_ends, context_len))
+        if mode == "dt-atari" and self._first_draw >= dataset.num_steps - context_len:
+            raise ValueError(
+                f"--context-len {context_len} is too long for {dataset.directory} in dt-atari mode: every window would "
+                f"start before step 0 (an episode ends at step {self._first_draw}, before step {context_len}, after every "
+                f"draw in [0, {dataset.num_steps - context_len})); the longest usable context is "
+                f"{longest_dt_atari_context(dataset)} steps"
+            )
         self.dataset = dataset
         self.K = int(context_len)
         self.batch_size = int(batch_size)
@@ -73,14 +102,24 @@ class ContextWindowSampler:
         self._step_episode_end = np.repeat(dataset.episode_ends, dataset.episode_lengths)
 
     def _dt_atari_bounds(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Draw ``n`` windows, redrawing whole rounds of ``n`` while refused draws leave the batch short
+        (the random stream every committed run was trained with). After ``DT_ATARI_ROUNDS`` rounds the
+        rest is drawn among the accepted draws only: the same distribution, in bounded time."""
         ends_table = self.dataset.episode_ends
-        starts = np.empty(0, np.int64)
-        while len(starts) < n:
-            idx = self.rng.integers(0, self.dataset.num_steps - self.K, size=n)
+        stop = self.dataset.num_steps - self.K
+
+        def window_starts(idx: np.ndarray) -> np.ndarray:
             first_end = ends_table[np.searchsorted(ends_table, idx, side="right")]
-            done = np.minimum(first_end, idx + self.K)
-            s = done - self.K
+            return np.minimum(first_end, idx + self.K) - self.K
+
+        starts = np.empty(0, np.int64)
+        for _ in range(DT_ATARI_ROUNDS):
+            s = window_starts(self.rng.integers(0, stop, size=n))
             starts = np.concatenate([starts, s[s >= 0]])
+            if len(starts) >= n:
+                break
+        else:
+            starts = np.concatenate([starts, window_starts(self.rng.integers(self._first_draw, stop, size=n - len(starts)))])
         starts = starts[:n]
         return starts, starts + self.K
 

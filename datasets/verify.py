@@ -1,7 +1,11 @@
 """``corridor dataset verify``: every check of a dataset that a reader does not do on open.
 
-Checksums, schema, per-episode boundaries and flags, returns against rewards, unique episode ids
-across shards, and files in the directory that the manifest does not list. Read-only throughout.
+Each listed shard is opened through the reader's shard check (schema, episode table, format
+version: one decision, in ``datasets.reader``); on top of it, checksums, per-episode flags, returns
+against rewards, actions in range and unique episode ids across shards. Files in the directory that
+the manifest does not list (a writer's leftover temporary file, an unlisted shard, a shard that
+recovery set aside) are no part of the dataset: they are named as notes and do not fail it.
+Read-only throughout.
 """
 
 from __future__ import annotations
@@ -12,10 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from datasets.errors import DatasetError, ManifestError, ShardError
-from datasets.manifest import MANIFEST_NAME, Manifest
+from datasets.manifest import MANIFEST_NAME, Manifest, sha256_of
 from datasets.reader import DEFAULT_CHUNK_CACHE_MB, _Shard
 from datasets.schema import ACTION_NVEC
-from datasets.writer import sha256_of
+from datasets.writer import SET_ASIDE_SUFFIXES, TMP_SUFFIX
 
 
 @dataclasses.dataclass
@@ -24,7 +28,8 @@ class VerifyReport:
     shards_checked: int = 0
     steps: int = 0
     episodes: int = 0
-    problems: list[tuple[str, str]] = dataclasses.field(default_factory=list)  # (file, reason)
+    problems: list[tuple[str, str]] = dataclasses.field(default_factory=list)  # (file, reason): the dataset is damaged
+    notes: list[tuple[str, str]] = dataclasses.field(default_factory=list)  # (file, what it is): files beside the dataset
 
     @property
     def ok(self) -> bool:
@@ -33,18 +38,16 @@ class VerifyReport:
     def add(self, file: Path | str, reason: str) -> None:
         self.problems.append((str(file), reason))
 
+    def note(self, file: Path | str, what: str) -> None:
+        self.notes.append((str(file), what))
+
 
 def _check_episodes(shard: _Shard, report: VerifyReport) -> None:
+    """Flags, returns and actions of each episode; the episode table itself was checked on open."""
     ep = shard.episodes
     n = len(shard.reward)
     starts, lengths = ep["start"], ep["length"]
     if len(starts) == 0:
-        if n:
-            report.add(shard.path, f"{n} steps but no episodes")
-        return
-    expected_starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    if (lengths <= 0).any() or not np.array_equal(starts, expected_starts) or int(lengths.sum()) != n:
-        report.add(shard.path, "episode boundaries: starts/lengths do not tile the steps")
         return
     terminated = shard.h5["steps/terminated"][()]
     truncated = shard.h5["steps/truncated"][()]
@@ -109,8 +112,10 @@ def verify_dataset(directory: Path | str, *, checksums: bool = True) -> VerifyRe
     for path in sorted(directory.iterdir()):
         if path.name in listed:
             continue
-        if path.name.endswith(".tmp"):
-            report.add(path, "leftover temporary file from an interrupted writer (not part of the dataset; safe to delete)")
+        if path.name.endswith(TMP_SUFFIX):
+            report.note(path, "leftover temporary file from an interrupted writer (not part of the dataset; safe to delete)")
         elif path.suffix == ".h5":
-            report.add(path, "shard file not listed in the manifest (not part of the dataset)")
+            report.note(path, "shard file not listed in the manifest (not part of the dataset)")
+        elif path.suffix in SET_ASIDE_SUFFIXES:
+            report.note(path, f"set aside by recovery: {SET_ASIDE_SUFFIXES[path.suffix]} (not part of the dataset)")
     return report

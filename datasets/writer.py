@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import fcntl
-import hashlib
+import logging
 import os
 import time
 from pathlib import Path
@@ -23,7 +23,8 @@ import h5py
 import numpy as np
 
 from datasets.errors import DatasetError, DatasetExists, ShardError
-from datasets.manifest import MANIFEST_NAME, SHARD_NAME_RE, Manifest, ShardEntry, check_shard_name
+from datasets.manifest import FORMAT_VERSION, MANIFEST_NAME, SHARD_NAME_RE, Manifest, ShardEntry, check_shard_name, sha256_of
+from datasets.reader import TrajectoryDataset, _Shard
 from datasets.schema import (
     ACTION_NVEC,
     DEFAULT_CODEC,
@@ -37,18 +38,17 @@ from datasets.schema import (
 
 EPISODES_PER_SLOT = 1_000_000  # episode id = slot * EPISODES_PER_SLOT + index in the shard
 TMP_SUFFIX = ".tmp"
+# what recovery renames an unlisted shard to when it will not adopt it (<name><suffix>), and why
+SET_ASIDE_SUFFIXES = {
+    ".unreadable": "it fails the reader's shard check",
+    ".duplicate": "its episode ids are already in the dataset",
+}
+
+log = logging.getLogger(__name__)
 
 
 def shard_file_name(slot: int) -> str:
     return check_shard_name(f"shard-{slot:06d}.h5")
-
-
-def sha256_of(path: Path, block: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(block):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 WRITERS_LOCK = ".writers.lock"  # every open shard writer holds it shared; recovery holds it exclusively
@@ -110,18 +110,36 @@ class ShardInfo:
         return ShardEntry(self.file, self.steps, self.episodes, self.sha256, self.bytes)
 
 
-def read_closed_shard(path: Path) -> ShardInfo:
-    """The :class:`ShardInfo` of a shard a writer closed (renamed into place) but nobody committed.
+def _open_closed_shard(path: Path) -> tuple[ShardInfo, np.ndarray]:
+    """The :class:`ShardInfo` and the episode ids of a shard a writer closed (renamed into place) but
+    nobody committed, opened through the reader's shard check: ShardError naming it if it fails.
 
     Closed shards are whole: ``close()`` trims every column to whole episodes before the rename."""
     path = Path(path)
+    shard = _Shard(path, None, chunk_cache_mb=1)
     try:
-        with h5py.File(path, "r") as h5:
-            lengths = h5["episodes"]["length"][:]
-            returns = tuple(float(r) for r in h5["episodes"]["return"][:])
-    except (OSError, KeyError) as exc:
-        raise ShardError(path, f"closed shard cannot be read ({exc})") from None
-    return ShardInfo(path.name, int(lengths.sum()), len(lengths), sha256_of(path), path.stat().st_size, returns)
+        ids, lengths, returns = shard.episodes["id"], shard.episodes["length"], shard.episodes["return"]
+    finally:
+        shard.close()
+    info = ShardInfo(path.name, int(lengths.sum()), len(lengths), sha256_of(path), path.stat().st_size,
+                     tuple(float(r) for r in returns))
+    return info, ids
+
+
+def read_closed_shard(path: Path) -> ShardInfo:
+    """The :class:`ShardInfo` of a shard a writer closed but nobody committed (see :func:`_open_closed_shard`)."""
+    return _open_closed_shard(path)[0]
+
+
+def _set_aside(path: Path, suffix: str, reason: str) -> Path:
+    """Rename an unlisted shard that recovery will not adopt to ``<name><suffix>`` (never over another file)."""
+    target = path.with_name(path.name + suffix)
+    k = 1
+    while target.exists():
+        target, k = path.with_name(f"{path.name}.{k}{suffix}"), k + 1
+    os.replace(path, target)
+    log.warning("%s: not adopted (%s); set aside as %s", path, reason, target.name)
+    return target
 
 
 class EpisodeBuffer:
@@ -189,7 +207,7 @@ class ShardWriter:
         self._compression = compression_kwargs(codec, level)
         self._lock = hold_writers_lock(self.directory)  # until the shard is renamed into place or dropped
         self._h5 = h5py.File(self.tmp_path, "w", libver="latest")
-        self._h5.attrs["format_version"] = 1
+        self._h5.attrs["format_version"] = FORMAT_VERSION
         self._h5.attrs["codec"] = codec
         steps = self._h5.create_group("steps")
         episodes = self._h5.create_group("episodes")
@@ -363,18 +381,35 @@ class DatasetWriter:
         into place) but the coordinator had not committed yet, and delete what was still being
         written. Committed shards are not touched. A writer can outlive its crashed server for a
         few seconds (a Ray actor notices late that its node is gone) and go on writing shards, so
-        recovery first waits, up to ``wait_s``, until no writer holds the dataset's writers lock."""
+        recovery first waits, up to ``wait_s``, until no writer holds the dataset's writers lock.
+
+        A shard is adopted only if it passes the reader's shard check and brings no episode id the
+        dataset has already; any other is set aside (renamed ``<name>.unreadable`` or
+        ``<name>.duplicate``, logged), so recovery always finishes and the next one does not meet it again."""
         directory = Path(directory)
         writer = cls(directory, Manifest.load(directory))
         with hold_writers_lock(directory, exclusive=True, wait_s=wait_s):
             remove_all_temporaries(directory)
             listed = {s.file for s in writer.manifest.shards}
+            with TrajectoryDataset.open(directory, strict=False) as committed:
+                seen = set(committed.episode_ids.tolist())
             adopted = []
             for path in sorted(directory.glob("shard-*.h5")):
                 if path.name in listed or not SHARD_NAME_RE.match(path.name):
                     continue
-                info = read_closed_shard(path)
+                try:
+                    info, ids = _open_closed_shard(path)
+                except ShardError as exc:
+                    _set_aside(path, ".unreadable", exc.reason)
+                    continue
+                ids = ids.tolist()
+                clash = seen.intersection(ids)
+                if clash or len(set(ids)) < len(ids):
+                    why = f"episode id {min(clash)} is already in the dataset" if clash else "an episode id appears twice in it"
+                    _set_aside(path, ".duplicate", why)
+                    continue
                 writer._commit(info)
+                seen.update(ids)
                 adopted.append(info)
         return writer, adopted
 

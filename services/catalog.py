@@ -13,6 +13,7 @@ import json
 import time
 from pathlib import Path
 
+from datasets.manifest import MANIFEST_NAME
 from datasets.names import NAME_RE, check_name
 from services.errors import Invalid, NotFound, Unreadable, relative_to_home
 from services.policy_factory import (APPO, DT, RANDOM, PolicySource, appo_source, dt_source, random_source,
@@ -40,11 +41,11 @@ class Catalog:
 
     # --- datasets -------------------------------------------------------------------------------
     def dataset_names(self) -> list[str]:
-        return _names_holding(self.datasets_dir, "manifest.json")
+        return _names_holding(self.datasets_dir, MANIFEST_NAME)
 
     def dataset_path(self, name: str, *, exists: bool = True) -> Path:
         path = self.datasets_dir / check_name("dataset", name)
-        if exists and not (path / "manifest.json").is_file():
+        if exists and not (path / MANIFEST_NAME).is_file():
             raise NotFound(f"unknown dataset {name!r}; datasets: {', '.join(self.dataset_names()) or 'none'}")
         return path
 

@@ -27,7 +27,8 @@ def dataset_info(
     directory: DatasetDir,
     as_json: Annotated[bool, typer.Option("--json", help="print JSON instead of text")] = False,
 ) -> None:
-    """Episodes, steps, return statistics, size on disk, compression and provenance."""
+    """Episodes, steps, return statistics, size on disk, compression and provenance of the readable
+    shards; exit 1 if a shard could not be read (named as SKIPPED)."""
     # lazy
     from datasets import DatasetError, TrajectoryDataset
 
@@ -38,6 +39,8 @@ def dataset_info(
         fail(str(exc))
     if as_json:
         typer.echo(json.dumps(summary, indent=2))
+        if summary["skipped_shards"]:
+            raise typer.Exit(1)  # a damaged dataset: the summary is of the shards that could be read
         return
     r, ln = summary["return"], summary["length"]
     lines = [
@@ -66,6 +69,8 @@ def dataset_info(
     for skipped in summary["skipped_shards"]:
         lines.append(f"SKIPPED      {skipped}")
     typer.echo("\n".join(lines))
+    if summary["skipped_shards"]:
+        raise typer.Exit(1)
 
 
 @app.command("verify")
@@ -73,11 +78,14 @@ def dataset_verify(
     directory: DatasetDir,
     checksums: Annotated[bool, typer.Option(help="check every shard's SHA-256")] = True,
 ) -> None:
-    """Check checksums, schema and episode boundaries; exit 1 naming each bad file."""
+    """Check checksums, schema and episode boundaries; exit 1 naming each bad file. Files beside the
+    dataset (leftover temporary files, unlisted shards) are named as notes."""
     # lazy
     from datasets import verify_dataset
 
     report = verify_dataset(directory, checksums=checksums)
+    for file, what in report.notes:
+        typer.secho(f"NOTE {file}: {what}", fg=typer.colors.YELLOW, err=True)
     if report.ok:
         typer.echo(f"OK: {report.shards_checked} shards, {report.episodes} episodes, {report.steps} steps")
         return
@@ -101,11 +109,14 @@ def dataset_actions(
     from training.config import format_groups
 
     try:
-        settings = StructureSettings(quantile=quantile, affinity=affinity)
-        with TrajectoryDataset.open(directory) as ds:
-            result = analyse(ds, settings)
+        settings = StructureSettings(quantile=quantile, affinity=affinity)  # typer has checked --affinity's choices
     except ValueError as exc:
-        fail(str(exc), 2)
+        fail(f"--quantile: {exc}", 2)
+    try:
+        with TrajectoryDataset.open(directory) as ds:
+            if ds.num_episodes == 0:
+                fail(f"{directory}: the dataset holds no episodes: no actions to analyse", 2)
+            result = analyse(ds, settings)
     except DatasetError as exc:
         fail(str(exc))
     if out is not None:
@@ -146,15 +157,30 @@ def dataset_export(
 ) -> None:
     """Write the dataset in another library's format (Minari's HDF5 layout)."""
     # lazy
-    from datasets import DatasetError, TrajectoryDataset
-    from datasets.minari_export import export_minari
+    from datasets import DatasetError, DatasetExists, TrajectoryDataset
+    from datasets.minari_export import export_minari, minari_data_dir
     from workers.env import gym_env_spec
 
+    if out.exists() and not out.is_dir():
+        fail(f"--out {out}: is a file; give the root folder of exported datasets", 2)
+    try:
+        minari_data_dir(out, dataset_id)  # before the dataset is read (and its checksums computed)
+    except ValueError as exc:
+        fail(f"--dataset-id: {exc}", 2)
+    except DatasetExists as exc:
+        fail(str(exc), 2)
+    spec = gym_env_spec()
     try:
         with TrajectoryDataset.open(directory, verify_checksums=verify_checksums) as ds:
-            if ds.manifest.env.get("id") != gym_env_spec()["id"]:
-                fail(f"{directory}: made in env {ds.manifest.env.get('id')!r}; this corridor exports {gym_env_spec()['id']!r} only")
-            path = export_minari(ds, out, dataset_id, env_spec=json.dumps(gym_env_spec()))
+            if ds.manifest.env.get("id") != spec["id"]:
+                fail(f"{directory}: made in env {ds.manifest.env.get('id')!r}; this corridor exports {spec['id']!r} only", 2)
+            try:
+                path = export_minari(ds, out, dataset_id, env_spec=json.dumps(spec))
+            except OSError as exc:  # a file where a folder is to be, or a place this process cannot write
+                where = f": {exc.filename}" if exc.filename else ""
+                fail(f"--out {out}: cannot write the export there ({exc.strerror or exc}{where})", 2)
+    except DatasetExists as exc:  # appeared while the dataset was being read
+        fail(str(exc), 2)
     except DatasetError as exc:
         fail(str(exc))
     typer.echo(f"exported to {path}  (load with MINARI_DATASETS_PATH={out} minari.load_dataset({dataset_id!r}))")

@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import logging
+import shutil
 import tracemalloc
+from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 
 from conftest import run_cli, synthetic_episode, write_synthetic
-from datasets import DatasetError, DatasetWriter, ManifestError, ShardError, TrajectoryDataset, verify_dataset
-from datasets.writer import ShardWriter, sha256_of
+from datasets import (FORMAT_VERSION, DatasetError, DatasetWriter, Manifest, ManifestError, ShardError, TrajectoryDataset,
+                      verify_dataset)
+from datasets.writer import ShardWriter, sha256_of, shard_file_name
 from workers.episodes import RandomBatchedPolicy, record_episodes
 
 
@@ -186,10 +191,11 @@ def test_leftover_temporary_file_is_ignored_by_readers_and_named_by_verify(datas
     with TrajectoryDataset.open(dataset_copy) as ds:
         assert len(ds.shards) == 3
     report = verify_dataset(dataset_copy)
-    assert len(report.problems) == 1
-    assert report.problems[0][0].endswith(".shard-000042.h5.tmp") and "leftover temporary file" in report.problems[0][1]
+    assert report.ok and report.problems == []  # not part of the dataset: named, not failed
+    assert len(report.notes) == 1
+    assert report.notes[0][0].endswith(".shard-000042.h5.tmp") and "leftover temporary file" in report.notes[0][1]
     crashed.abort()
-    assert verify_dataset(dataset_copy).ok
+    assert verify_dataset(dataset_copy).notes == []
 
 
 def test_readers_never_modify_data(dataset_copy):
@@ -256,7 +262,8 @@ def test_recover_commits_closed_shards_and_drops_open_ones(tmp_path):
     open_.add_episode(synthetic_episode(6, seed=200))
     open_._h5.flush()
     open_._lock.close()  # its process died mid-shard: the writers lock went with it, the temporary file stayed
-    assert not verify_dataset(directory).ok
+    report = verify_dataset(directory)  # files beside the dataset are named, the dataset itself is sound
+    assert report.ok and sorted(Path(f).name for f, _ in report.notes) == [".shard-000002.h5.tmp", "shard-000001.h5"]
     _, adopted = DatasetWriter.recover(directory)
     assert [(a.file, a.steps, a.episodes) for a in adopted] == [("shard-000001.h5", 15, 3)]
     assert verify_dataset(directory).ok and (directory / "shard-000000.h5").read_bytes() == committed
@@ -367,3 +374,106 @@ def test_a_manifest_with_malformed_shards_is_a_manifest_error_and_one_cli_line(d
         proc = run_cli(*command, check=False)
         assert proc.returncode == 1, (command, proc.stderr)
         assert "Traceback" not in proc.stderr and "manifest.json: malformed" in proc.stderr, (command, proc.stderr)
+
+
+def _relist(directory):
+    """Make the manifest vouch for the shard files as they are now (bytes, sha256): damage that only
+    the shard's own check can see."""
+    manifest = Manifest.load(directory)
+    manifest.shards = [dataclasses.replace(e, bytes=(directory / e.file).stat().st_size, sha256=sha256_of(directory / e.file))
+                       for e in manifest.shards]
+    manifest.save(directory)
+
+
+def _rewrite_episode_column(shard, name, edit):
+    with h5py.File(shard, "r+") as f:
+        values = edit(f[f"episodes/{name}"][()])
+        del f[f"episodes/{name}"]
+        f["episodes"].create_dataset(name, data=values)
+
+
+# shard 0 holds episodes 0, 1, 2 of 5, 7 and 4 steps: starts 0, 5, 12; 16 steps
+EPISODE_TABLE_DAMAGE = {
+    "a start row missing": ("start", lambda s: s[:-1], "episode table: /episodes/start has 2 rows, /episodes/id 3"),
+    "a start shifted": ("start", lambda s: s + np.array([0, 1, 0]), "episode table: episode 1 starts at step 6, the lengths before it say 5"),
+    "a length short": ("length", lambda n: n - np.array([0, 0, 1]), "episode table: the episodes cover 15 steps, the shard holds 16"),
+    "an empty episode": ("length", lambda n: n * np.array([1, 0, 1]), "episode table: episode 1 has length 0"),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(EPISODE_TABLE_DAMAGE))
+def test_an_episode_table_that_does_not_tile_the_steps_is_a_shard_error_naming_the_shard(tmp_path, damage):
+    column, edit, reason = EPISODE_TABLE_DAMAGE[damage]
+    directory = write_synthetic(tmp_path / "d", [[5, 7, 4], [6]])
+    bad = directory / "shard-000000.h5"
+    _rewrite_episode_column(bad, column, edit)
+    _relist(directory)
+    with pytest.raises(ShardError) as exc:
+        TrajectoryDataset.open(directory)
+    assert exc.value.path == bad and exc.value.reason == reason
+    with TrajectoryDataset.open(directory, strict=False) as ds:  # the other shard stays readable
+        assert ds.num_steps == 6 and [str(e) for e in ds.skipped] == [f"{bad}: {reason}"]
+    assert verify_dataset(directory).problems == [(str(bad), reason)]  # verify makes the same one check
+
+
+def test_info_on_a_shard_with_fewer_start_rows_is_a_skipped_shard_not_a_traceback(tmp_path):
+    directory = write_synthetic(tmp_path / "d", [[5, 7, 4], [6]])
+    bad = directory / "shard-000000.h5"
+    _rewrite_episode_column(bad, "start", lambda s: s[:-1])
+    _relist(directory)
+    proc = run_cli("dataset", "info", directory, check=False)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert f"SKIPPED      {bad}: episode table: /episodes/start has 2 rows, /episodes/id 3" in proc.stdout
+
+
+def test_a_shard_of_a_newer_format_version_is_refused_in_one_line_naming_both_versions(tmp_path):
+    directory = write_synthetic(tmp_path / "d", [[5]])
+    shard = directory / "shard-000000.h5"
+    with h5py.File(shard, "r") as f:
+        assert f.attrs["format_version"] == FORMAT_VERSION
+    with h5py.File(shard, "r+") as f:
+        f.attrs["format_version"] = FORMAT_VERSION + 1
+    _relist(directory)
+    with pytest.raises(ShardError) as exc:
+        TrajectoryDataset.open(directory)
+    assert str(exc.value) == (f"{shard}: format version {FORMAT_VERSION + 1} is newer than this corridor reads "
+                              f"(version {FORMAT_VERSION}); read it with a newer corridor")
+
+
+def _closed_shard(directory, slot, lengths):
+    """A shard a writer closed (renamed into place) and no coordinator committed."""
+    writer = ShardWriter(directory, slot)
+    for k, n in enumerate(lengths):
+        writer.add_episode(synthetic_episode(n, seed=100 * slot + k))
+    writer.close()
+    return directory / shard_file_name(slot)
+
+
+def test_recovery_adopts_only_sound_new_shards_and_sets_the_others_aside(tmp_path, caplog):
+    """A copied shard (episode ids the dataset has) was adopted, and a truncated one made recovery
+    raise after earlier adoptions were saved, so every later recovery failed on it. Now each
+    candidate passes the reader's shard check and brings new ids, or is set aside, and recovery goes on."""
+    directory = write_synthetic(tmp_path / "d", [[5, 7]])
+    committed = (directory / "shard-000000.h5").read_bytes()
+    _closed_shard(directory, 1, [4, 6])  # sound
+    truncated = _closed_shard(directory, 2, [5])
+    with open(truncated, "r+b") as f:
+        f.truncate(truncated.stat().st_size // 2)
+    shutil.copy(directory / "shard-000000.h5", directory / "shard-000003.h5")  # ids 0 and 1 again
+    _closed_shard(directory, 4, [3])  # sound, after the bad ones
+    _rewrite_episode_column(_closed_shard(directory, 5, [2, 2]), "start", lambda s: s[:-1])  # HDF5 fine, table not
+    with caplog.at_level(logging.WARNING, logger="datasets.writer"):
+        _, adopted = DatasetWriter.recover(directory)
+    assert [(a.file, a.steps, a.episodes) for a in adopted] == [("shard-000001.h5", 10, 2), ("shard-000004.h5", 3, 1)]
+    aside = sorted(p.name for p in directory.iterdir() if p.suffix in (".unreadable", ".duplicate"))
+    assert aside == ["shard-000002.h5.unreadable", "shard-000003.h5.duplicate", "shard-000005.h5.unreadable"]
+    assert not list(directory.glob("shard-00000[235].h5"))
+    assert "episode id 0 is already in the dataset" in caplog.text and "/episodes/start has 1 rows" in caplog.text
+    assert (directory / "shard-000000.h5").read_bytes() == committed
+    report = verify_dataset(directory)
+    assert report.ok, report.problems
+    assert sorted(Path(f).name for f, _ in report.notes) == aside
+    with TrajectoryDataset.open(directory) as ds:
+        assert ds.num_steps == 12 + 10 + 3 and len(set(ds.episode_ids.tolist())) == ds.num_episodes == 5
+    _, again = DatasetWriter.recover(directory)  # nothing left to meet again
+    assert again == [] and len(Manifest.load(directory).shards) == 3

@@ -95,3 +95,68 @@ def test_bad_sampler_arguments(short_episodes):
             ContextWindowSampler(ds, 8, 4, mode="gym")
         with pytest.raises(DatasetError, match="too few for windows of 500 steps"):
             ContextWindowSampler(ds, 500, 4)
+
+
+def _accepted_draws(ends: list[int], n: int, K: int) -> list[int]:
+    """The dt-atari draws i in [0, N - K) that are not refused, by the rule itself: the window ends at the
+    first episode end after i or at i + K, whichever is first, and must not start before step 0."""
+    return [i for i in range(n - K) if min(min(e for e in ends if e > i), i + K) - K >= 0]
+
+
+@pytest.mark.parametrize("lengths, longest", [([3, 8], 7), ([5, 5, 20], 19), ([3, 12, 5, 2, 9], 15), ([1, 1, 1, 6], 5)])
+def test_dt_atari_refuses_exactly_the_contexts_that_no_draw_can_serve(tmp_path, lengths, longest):
+    """Episodes of 3 and 8 steps with K = 10 (or 5, 5, 20 with K = 20) passed the old check (an episode
+    ends after step K) and then sample() drew forever: every draw's window started before step 0."""
+    directory = write_synthetic(tmp_path / "d", [lengths])
+    with TrajectoryDataset.open(directory) as ds:
+        n, ends = ds.num_steps, ds.episode_ends.tolist()
+        for K in range(1, n):
+            accepted = _accepted_draws(ends, n, K)
+            if not accepted:
+                with pytest.raises(ValueError) as exc:
+                    ContextWindowSampler(ds, K, batch_size=4, mode="dt-atari")
+                assert f"--context-len {K} is too long for {directory}" in str(exc.value)
+                assert str(exc.value).endswith(f"the longest usable context is {longest} steps")
+                continue
+            assert K <= longest
+            batch = ContextWindowSampler(ds, K, batch_size=8, mode="dt-atari", seed=K).sample()  # returns
+            possible = {min(min(e for e in ends if e > i), i + K) - K for i in accepted}
+            assert set(batch.starts.tolist()) <= possible, (K, batch.starts, possible)
+        assert _accepted_draws(ends, n, longest) and not _accepted_draws(ends, n, longest + 1)
+        ContextWindowSampler(ds, longest + 1, batch_size=4, mode="episode")  # the episode rule never starts before 0
+
+
+def test_a_draw_that_is_refused_is_drawn_again_among_those_that_are_not(tmp_path):
+    # episodes of 3 and 8 steps, K = 7: of the draws 0..3 only 3 is not refused (its window is steps 3..9)
+    directory = write_synthetic(tmp_path / "d", [[3, 8]])
+    with TrajectoryDataset.open(directory) as ds:
+        batch = ContextWindowSampler(ds, 7, batch_size=64, seed=0).sample()
+        assert batch.starts.tolist() == [3] * 64 and batch.mask.all()
+        assert np.array_equal(batch.obs[0, :, 0, 0, 0], ds.read("obs", 3, 10)[:, 0, 0, 0])
+
+
+def test_refused_draws_keep_the_random_stream_of_the_committed_runs(tmp_path):
+    """Refused draws are redrawn in whole rounds, as every committed run was trained: the same seed gives
+    the same windows as that rule written out here (so a study run retrained from its recipe matches)."""
+    directory = write_synthetic(tmp_path / "d", [[3, 12, 5, 2, 9]])
+    with TrajectoryDataset.open(directory) as ds:
+        ends, K, n = ds.episode_ends, 10, 16
+        rng = np.random.default_rng(3)
+        expected = np.empty(0, np.int64)
+        for _ in range(2):  # two batches
+            got = np.empty(0, np.int64)
+            while len(got) < n:
+                idx = rng.integers(0, ds.num_steps - K, size=n)
+                s = np.minimum(ends[np.searchsorted(ends, idx, side="right")], idx + K) - K
+                got = np.concatenate([got, s[s >= 0]])
+            expected = np.concatenate([expected, got[:n]])
+        sampler = ContextWindowSampler(ds, K, batch_size=n, seed=3)
+        assert (expected < 0).sum() == 0 and np.array_equal(np.concatenate([sampler.sample().starts, sampler.sample().starts]), expected)
+
+
+def test_a_dataset_that_accepts_one_draw_in_hundreds_still_samples_at_once(tmp_path):
+    # episodes of 199 and 201 steps, K = 200: of the draws 0..199 only 199 is accepted (p = 1/200)
+    directory = write_synthetic(tmp_path / "d", [[199, 201]])
+    with TrajectoryDataset.open(directory) as ds:
+        batch = ContextWindowSampler(ds, 200, batch_size=4, seed=0).sample()
+        assert batch.starts.tolist() == [199] * 4 and batch.mask.all()
