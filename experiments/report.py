@@ -3,7 +3,9 @@
 ``write_report(results_dir, plan)`` writes ``report.md``, ``report.csv``, ``report.json`` and the
 plots (``report.png`` bars, ``curves.png`` training losses, ``conditioning.png`` achieved return
 against target return-to-go) into ``results/<experiment>/``; ``write_index(results_root)`` writes
-``results/README.md`` with every experiment's tables and the hand-written ``conclusion.md``.
+``results/README.md`` with every experiment's tables and the hand-written ``conclusion.md``, once
+every experiment's files have been read and checked (``load_results``), so a damaged file leaves
+every report as it was. A root holding none of the plans' experiments is refused.
 Beside the Table 6.3 cells, each run's late training loss and return, and their rank correlation:
 under an aggressive learning rate whether a run fits at all can decide its return more than its
 tokeniser does.
@@ -18,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from experiments.recipes import ExperimentPlan
-from experiments.runs import BEST, median_seconds_per_step, per_seed_returns, seconds_per_step
+from experiments.runs import (BEST, ResultRequest, RunSpec, check_result, median_seconds_per_step, per_seed_returns, read_reference,
+                              read_result, seconds_per_step)
 from experiments.stats import bootstrap_mean, paired_difference
 
 LABELS = {("baseline", "standard"): ("Baseline", "PE"), ("baseline", "none"): ("Baseline", "No PE"),
@@ -83,12 +86,31 @@ def loss_return_correlation(rows: list[dict], *, n_resamples: int = 20_000) -> d
     return {"n": len(pts), "rho": float(test.statistic), "p": float(test.pvalue)}
 
 
-def load_results(results_dir: Path) -> tuple[dict[tuple[str, str], list[dict]], dict[str, dict]]:
+def load_results(results_dir: Path, plan: ExperimentPlan) -> tuple[dict[tuple[str, str], list[dict]], dict[str, dict]]:
+    """An experiment's run results by (variant, pe) and its reference rows, each file read by
+    ``experiments.runs`` (a damaged file or a missing field: ValueError naming the file and the
+    field) and checked against the plan and the experiment's first run: the runs of one experiment
+    share their dataset, preset, config and evaluation episodes, and at each target the same seeded
+    episodes, else they would not compare pair by pair."""
     runs: dict[tuple[str, str], list[dict]] = {}
+    request, seeds_at = None, {}
     for path in sorted((results_dir / "runs").glob("*.json")):
-        r = json.loads(path.read_text())
+        r = read_result(path)
+        if r["experiment"] != plan.name:
+            raise ValueError(f"{path}: experiment is {r['experiment']!r} there, but it lies in experiment {plan.name!r}'s folder")
+        if request is None:
+            request = ResultRequest(experiment=plan.name, preset=r["preset"], overrides=plan.overrides,
+                                    manifest_sha256=r["dataset"]["manifest_sha256"],
+                                    episodes=next((ev["episodes"] for ev in r["evaluations"].values()), None),
+                                    asked=f"in {path.name}", hint=": the runs of one experiment must share them")
+        check_result(path, r, RunSpec(path.stem, r["variant"], r["pe"], r["train_seed"], ()), request)
+        for label, ev in r["evaluations"].items():
+            first, seeds = seeds_at.setdefault(label, (path, ev["seeds"]))
+            if ev["seeds"] != seeds:
+                raise ValueError(f"{path}: evaluations.{label}.seeds differ from {first.name}'s: every run of an experiment "
+                                 f"plays the same seeded episodes")
         runs.setdefault((r["variant"], r["pe"]), []).append(r)
-    reference = {p.stem: json.loads(p.read_text()) for p in sorted((results_dir / "reference").glob("*.json"))}
+    reference = {p.stem: read_reference(p) for p in sorted((results_dir / "reference").glob("*.json"))}
     return runs, reference
 
 
@@ -111,12 +133,14 @@ def _shared(a: list[dict], b: list[dict], label: str) -> tuple[list[list[float]]
     sb = {r["train_seed"]: r for r in b if label in r["evaluations"]}
     seeds = sorted(set(sa) & set(sb))
     for s in seeds:
-        assert sa[s]["evaluations"][label]["seeds"] == sb[s]["evaluations"][label]["seeds"], "evaluations must share episodes"
+        if sa[s]["evaluations"][label]["seeds"] != sb[s]["evaluations"][label]["seeds"]:
+            raise ValueError(f"runs {sa[s]['run']} and {sb[s]['run']} played other episodes at target {label}: "
+                             f"a paired comparison needs the same seeded episodes")
     return [sa[s]["evaluations"][label]["returns"] for s in seeds], [sb[s]["evaluations"][label]["returns"] for s in seeds], seeds
 
 
 def summarise(results_dir: Path, plan: ExperimentPlan) -> dict:
-    runs, reference = load_results(results_dir)
+    runs, reference = load_results(results_dir, plan)
     labels = [BEST] + [f"{t:g}" for t in plan.extra_targets]
     tables = {label: [_row(v, pe, runs.get((v, pe), []), label, plan.seeds) for v, pe in plan.combos] for label in labels}
     comparisons = []
@@ -247,6 +271,11 @@ def markdown(summary: dict) -> str:
 def write_report(results_dir: Path, plan: ExperimentPlan) -> dict:
     results_dir = Path(results_dir)
     summary = summarise(results_dir, plan)
+    _write_report(results_dir, plan, summary)
+    return summary
+
+
+def _write_report(results_dir: Path, plan: ExperimentPlan, summary: dict) -> None:
     (results_dir / "report.md").write_text(markdown(summary))
     (results_dir / "report.json").write_text(json.dumps(summary, indent=1))
     with open(results_dir / "report.csv", "w", newline="") as fh:
@@ -258,11 +287,10 @@ def write_report(results_dir: Path, plan: ExperimentPlan) -> dict:
                             r["seeds_done"], " ".join(f"{x:.3f}" for x in r["per_seed"]), r["thesis"]])
         for key, ref in summary["reference"].items():
             w.writerow(["", key, "", "", "", ref["return_mean"], ref["return_std"], "", "", "", "", ""])
-    _plots(results_dir, summary)
-    return summary
+    _plots(results_dir, plan, summary)
 
 
-def _plots(results_dir: Path, summary: dict) -> None:
+def _plots(results_dir: Path, plan: ExperimentPlan, summary: dict) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -281,7 +309,7 @@ def _plots(results_dir: Path, summary: dict) -> None:
         fig.tight_layout()
         fig.savefig(results_dir / "report.png", dpi=100)
         plt.close(fig)
-    runs, _ = load_results(results_dir)
+    runs, _ = load_results(results_dir, plan)
     if runs:
         fig, ax = plt.subplots(figsize=(8, 4.5))
         colours = plt.get_cmap("tab10")
@@ -317,23 +345,44 @@ def _plots(results_dir: Path, summary: dict) -> None:
         plt.close(fig)
 
 
+def one_experiment_folder(root: Path) -> str | None:
+    """Why ``root`` is not a results root but one experiment's folder (it holds ``runs/`` itself), or None."""
+    root = Path(root)
+    if (root / "runs").is_dir():
+        return f"{root} holds runs/ itself: it is one experiment's folder; the results root is the folder above it, {root.parent}"
+    return None
+
+
+def experiments_held(results_root: Path, plans: dict[str, ExperimentPlan]) -> list[str]:
+    """The experiments of ``plans`` that ``results_root`` holds (``<experiment>/runs/`` or
+    ``reference/``); ValueError naming them when it holds none."""
+    root = Path(results_root)
+    held = [name for name in plans if (root / name / "runs").is_dir() or (root / name / "reference").is_dir()]
+    if not held:
+        hint = one_experiment_folder(root)
+        raise ValueError(f"{root} holds none of the experiments {', '.join(plans)} (each as <results>/<experiment>/runs/)"
+                         + (f"; {hint}" if hint else ""))
+    return held
+
+
 def write_index(results_root: Path, plans: dict[str, ExperimentPlan]) -> Path:
-    """results/README.md: every experiment's report that has results, then the conclusion."""
+    """results/README.md: every experiment's report that has results, then the conclusion. Every
+    experiment's files are read and checked before any report is written."""
     results_root = Path(results_root)
+    summaries = {name: summarise(results_root / name, plans[name]) for name in experiments_held(results_root, plans)}
     parts = ["# Results: Table 6.3 and the data regimes", "",
              "Generated by `corridor experiment report` from the result files in this folder (one JSON per run, "
              "`<experiment>/runs/`); checkpoints and datasets are not committed. Regenerate a dataset with "
              "`corridor experiment data REGIME --out DIR` (the recipe is in `experiments/regimes.toml` and in each "
              "result's `dataset.recipe`; the manifest hash identifies it).", ""]
-    for name, plan in plans.items():
+    for name, summary in summaries.items():
         d = results_root / name
-        if (d / "runs").is_dir() or (d / "reference").is_dir():
-            write_report(d, plan)
-            parts.append((d / "report.md").read_text())
-            for png in ("report.png", "curves.png", "conditioning.png"):
-                if (d / png).is_file():
-                    parts.append(f"![{name} {png[:-4]}]({name}/{png})")
-            parts.append("")
+        _write_report(d, plans[name], summary)
+        parts.append((d / "report.md").read_text())
+        for png in ("report.png", "curves.png", "conditioning.png"):
+            if (d / png).is_file():
+                parts.append(f"![{name} {png[:-4]}]({name}/{png})")
+        parts.append("")
     conclusion = results_root / "conclusion.md"
     if conclusion.is_file():
         parts.append(conclusion.read_text())

@@ -22,8 +22,11 @@ can run three ways; the driver alone writes result files, so ``results/`` fills 
   where ``runs_dir`` is storage every node shares, and trains again from the start otherwise.
   SIGINT/SIGTERM write ``runs_dir/STOP``: running tasks that see it checkpoint and return.
 
-What runs a plan holds and what their result files say (names, targets, step costs) is
-``experiments.runs``, which the status and the report read too.
+Every check of the request comes first, before any work (``prepare_experiment``: the dataset
+and its recipe, the result files and reference rows already there against this request, the
+teacher); ``run_experiment`` then does the work. What runs a plan holds and what their result
+files say (names, targets, step costs, whether they match a request) is ``experiments.runs``,
+which the status and the report read too.
 """
 
 from __future__ import annotations
@@ -40,7 +43,8 @@ from typing import Callable
 
 from datasets.writer import sha256_of
 from experiments.recipes import ExperimentPlan
-from experiments.runs import PROGRESS_FILE, RunSpec, is_done, planned_runs
+from experiments.runs import (PROGRESS_FILE, ResultRequest, RunSpec, check_result, is_done, planned_runs, read_reference,
+                              read_result)
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +56,11 @@ STOP_GRACE_S = 120.0  # after a stop request, how long running tasks get to chec
 
 
 RUN_MEMORY_BYTES = 4 * 1024**3  # a cpu-preset run on a 100k-step regime: ~2.8 GB of frames in memory, the model, evaluation
+
+
+class ClusterCannotRun(ValueError):
+    """The Ray cluster joined cannot run the request as asked (fewer GPUs than ``gpus_per_run``):
+    a bad input, though only found once the cluster is joined."""
 
 
 def default_parallel() -> int:
@@ -131,10 +140,6 @@ def write_json(path: Path, obj: dict) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(obj, indent=1))
     tmp.replace(path)
-
-
-def _read_json(path: Path) -> dict | None:
-    return json.loads(path.read_text()) if path.is_file() else None
 
 
 # --------------------------------------------------------------------------- one run
@@ -286,34 +291,75 @@ class _ProgressFile:
 # --------------------------------------------------------------------------- the driver
 
 
-def run_experiment(config: RunnerConfig, on_event: Callable[[str], None] = log.info) -> dict:
-    """Every missing run of the plan; returns ``{"done": [...], "failed": {name: error}, "stopped": bool}``."""
+@dataclasses.dataclass(frozen=True)
+class PreparedExperiment:
+    """What ``prepare_experiment`` found, every check passed: the dataset's facts, the runs already
+    done, the runs to do and the reference rows still to play."""
+    data_facts: dict
+    done: tuple[str, ...]
+    jobs: tuple[RunJob, ...]
+    references: tuple[tuple[str, str], ...]
+    """(label, policy) of each reference row to play: ('random', 'random'), ('teacher', NAME)"""
+
+
+def prepare_experiment(config: RunnerConfig) -> PreparedExperiment:
+    """Every check of a request before any work starts; ValueError naming what is wrong.
+
+    The dataset must pass its checksums and come from the plan's regime: the study needs its data
+    made by the recipe (``corridor experiment data REGIME``), so a dataset whose manifest records
+    no recipe is refused too. Every result file the plan already has must have been made by this
+    request (``experiments.runs.check_result``: experiment, dataset manifest, preset, config,
+    evaluation episodes), and so must every reference row (episodes, policy); a teacher row still
+    to play needs a policy that loads."""
     from datasets import TrajectoryDataset
+    from training.config import preset_config
     from training.dt_player import resolve_target_rtg
 
     plan = config.plan
     with TrajectoryDataset.open(config.data, verify_checksums=True) as dataset:
         manifest_hash = dataset.manifest.sha256()
         recipe = dataset.manifest.extra.get("recipe")
-        if recipe and recipe.get("regime") != plan.regime:
+        if not recipe:
+            raise ValueError(f"{config.data} records no recipe in its manifest: experiment {plan.name!r} needs the dataset of "
+                             f"regime {plan.regime!r} (`corridor experiment data {plan.regime} --out DIR`)")
+        if recipe.get("regime") != plan.regime:
             raise ValueError(f"{config.data} was made by regime {recipe.get('regime')!r}; experiment {plan.name!r} needs {plan.regime!r}")
         best, _ = resolve_target_rtg("auto", float(dataset.episode_returns.max()))
         data_facts = {"manifest_sha256": manifest_hash, "recipe": recipe, "steps": dataset.num_steps,
                       "episodes": dataset.num_episodes, "best_return": best,
                       "return_mean": float(dataset.episode_returns.mean())}
-    _reference_rows(config, data_facts, on_event)
-    jobs = []
+    request = ResultRequest(experiment=plan.name, preset=config.preset, overrides=plan.overrides,
+                            manifest_sha256=manifest_hash, episodes=config.episodes)
+    previous = {}
+    for spec in planned_runs(plan, best):  # every run of the plan, not only the ones asked for now: all are reported
+        path = config.results_dir / "runs" / f"{spec.name}.json"
+        if path.is_file():
+            previous[spec.name] = read_result(path)
+            check_result(path, previous[spec.name], spec, request)
+    references = _reference_rows_to_play(config)
+    done, jobs = [], []
     for spec in planned_runs(plan, best, config.combos, config.max_seeds):
-        result_path = config.results_dir / "runs" / f"{spec.name}.json"
-        previous = _read_json(result_path)
-        if is_done(previous, spec):
-            on_event(f"{spec.name}: already done")
+        if is_done(previous.get(spec.name), spec):
+            done.append(spec.name)
             continue
+        preset_config(config.preset, variant=spec.variant, pe=spec.pe, seed=spec.seed, **dict(plan.overrides))  # fits the preset?
         jobs.append(RunJob(spec=spec, plan=plan, data=Path(config.data).resolve(), run_dir=Path(config.runs_dir).resolve() / spec.name,
                            stop_file=Path(config.runs_dir).resolve() / STOP_FILE, preset=config.preset, episodes=config.episodes,
                            eval_workers=config.eval_workers, envs=config.envs, checkpoint_every=config.checkpoint_every,
                            threads=config.threads_per_run if config.uses_ray or config.threads else None,
-                           data_facts=data_facts, previous=previous, handle_signals=not config.uses_ray))
+                           data_facts=data_facts, previous=previous.get(spec.name), handle_signals=not config.uses_ray))
+    return PreparedExperiment(data_facts=data_facts, done=tuple(done), jobs=tuple(jobs), references=references)
+
+
+def run_experiment(config: RunnerConfig, on_event: Callable[[str], None] = log.info,
+                   prepared: PreparedExperiment | None = None) -> dict:
+    """Every missing run of the plan; returns ``{"done": [...], "failed": {name: error}, "stopped": bool}``.
+    ``prepared``: what ``prepare_experiment(config)`` returned (it is called here when not given)."""
+    prepared = prepared or prepare_experiment(config)
+    for name in prepared.done:
+        on_event(f"{name}: already done")
+    _play_reference_rows(config, prepared, on_event)
+    jobs = list(prepared.jobs)
     outcome = {"done": [], "failed": {}, "stopped": False}
     if not jobs:
         return outcome
@@ -357,7 +403,7 @@ def _run_on_ray(config: RunnerConfig, jobs: list[RunJob], land, outcome: dict, o
     try:
         gpus = ray.cluster_resources().get("GPU", 0)
         if config.gpus_per_run > gpus:  # Ray would hold every run for GPUs that never come
-            raise ValueError(f"gpus-per-run {config.gpus_per_run:g}, but the Ray cluster has {gpus:g} GPU(s)"
+            raise ClusterCannotRun(f"gpus-per-run {config.gpus_per_run:g}, but the Ray cluster has {gpus:g} GPU(s)"
                              f"{f' ({config.address})' if config.address else ' here'}; pass --gpus-per-run 0 or a cluster with GPUs")
         task = ray.remote(train_and_evaluate).options(
             num_cpus=config.threads_per_run, num_gpus=config.gpus_per_run, max_retries=MAX_RETRIES, retry_exceptions=False)
@@ -398,26 +444,48 @@ def _run_on_ray(config: RunnerConfig, jobs: list[RunJob], land, outcome: dict, o
             ray.shutdown()
 
 
-def _reference_rows(config: RunnerConfig, data_facts: dict, on_event) -> None:
+def _reference_rows_to_play(config: RunnerConfig) -> tuple[tuple[str, str], ...]:
+    """The reference rows not played yet. A row already there (committed, for the results) is kept
+    only if it played the same number of episodes with the same policy; else the request is refused
+    rather than the row overwritten. A teacher still to play must load (unknown, malformed or
+    altered policies are refused here)."""
+    from workers.policy_registry import PolicyRegistry
+
+    rows = {"random": "random"}  # RandomBatchedPolicy's policy_id
+    if config.teacher:
+        rows["teacher"] = config.teacher
+    todo = []
+    for label, policy in rows.items():
+        path = config.results_dir / "reference" / f"{label}.json"
+        if not path.is_file():
+            if label == "teacher":
+                PolicyRegistry(config.registry).load_net(policy)
+            todo.append((label, policy))
+            continue
+        ref = read_reference(path)
+        for field, old, new in (("policy_id", ref["policy_id"], policy), ("episodes", ref["episodes"], config.episodes)):
+            if old != new:
+                flag = "--teacher" if field == "policy_id" else "--episodes"
+                raise ValueError(f"{path}: {field} is {old!r} there, {new!r} requested ({flag}); the reference rows are "
+                                 f"played once per experiment and kept: run with its settings, or use another --results")
+    return tuple(todo)
+
+
+def _play_reference_rows(config: RunnerConfig, prepared: PreparedExperiment, on_event) -> None:
     """The random floor and the teacher on the same seeded episodes, once per experiment."""
     from workers.appo_policy import BatchedAppoPolicy
     from workers.episodes import RandomBatchedPolicy
     from workers.evaluation import evaluate
     from workers.policy_registry import PolicyRegistry
 
-    rows = {"random": None}
-    if config.teacher:
-        rows["teacher"] = config.teacher
-    for label, name in rows.items():
+    for label, name in prepared.references:
         path = config.results_dir / "reference" / f"{label}.json"
-        if path.is_file() and json.loads(path.read_text())["episodes"] == config.episodes:
-            continue
         t0 = time.perf_counter()
-        if name is None:
+        if label == "random":
             policy = RandomBatchedPolicy(0)
         else:
             net, _ = PolicyRegistry(config.registry).load_net(name)
             policy = BatchedAppoPolicy(net, config.envs, seed=0, policy_id=name)
         ev = evaluate(policy, config.episodes, seed=0, num_envs=config.envs).to_json()
-        write_json(path, {**ev, "label": label, "dataset": data_facts, "wall_s": time.perf_counter() - t0})
+        write_json(path, {**ev, "label": label, "dataset": prepared.data_facts, "wall_s": time.perf_counter() - t0})
         on_event(f"{label}: return {ev['return_mean']:.2f} ± {ev['return_std']:.2f}")

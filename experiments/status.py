@@ -18,7 +18,8 @@ import time
 from pathlib import Path
 
 from experiments.recipes import ExperimentPlan
-from experiments.runs import PROGRESS_FILE, RunSpec, median_seconds_per_step, planned_runs, seconds_per_step
+from experiments.runs import (PROGRESS_FILE, ResultRequest, RunSpec, check_result, median_seconds_per_step, planned_runs,
+                              read_reference, read_result, seconds_per_step)
 
 RUNNING_IF_UPDATED_S = 420.0  # a checkpoint older than this (default checkpoint interval 300 s) is a stopped run
 
@@ -74,19 +75,30 @@ def _last_curve_step(path: Path) -> int | None:
 
 
 def experiment_status(plan: ExperimentPlan, results_dir: Path, runs_dir: Path, *, preset: str = "cpu",
-                      dataset_steps: int | None = None, parallel: int = 1, now: float | None = None) -> dict:
+                      dataset_steps: int | None = None, manifest_sha256: str | None = None, parallel: int = 1,
+                      now: float | None = None) -> dict:
+    """Where ``plan`` stands at ``preset``. A result file of the plan made by another request (another
+    experiment, preset or config; another dataset where ``manifest_sha256`` is given) is refused,
+    as the runner refuses it, naming the file and the field (``experiments.runs.check_result``)."""
     now = time.time() if now is None else now
     here = this_machine()
-    results = {p.stem: json.loads(p.read_text()) for p in sorted((Path(results_dir) / "runs").glob("*.json"))}
+    request = ResultRequest(experiment=plan.name, preset=preset, overrides=plan.overrides, manifest_sha256=manifest_sha256,
+                            hint=": that result belongs to another request (pass its --preset, or another --results)")
+    specs = {spec.name: spec for spec in planned_runs(plan)}
+    results = {}
+    for path in sorted((Path(results_dir) / "runs").glob("*.json")):
+        results[path.stem] = read_result(path)
+        if path.stem in specs:
+            check_result(path, results[path.stem], specs[path.stem], request)
     # finished runs per variant whose step cost can stand in for a run still to do
     rates: dict[str, list[dict]] = {}
     rates_sibling: dict[str, list[dict]] = {}  # this machine, the other experiments under the same results root
     rates_elsewhere: dict[str, list[dict]] = {}
     eval_s: list[float] = []
-    siblings = [json.loads(p.read_text()) for p in sorted(Path(results_dir).parent.glob("*/runs/*.json"))
+    siblings = [read_result(p) for p in sorted(Path(results_dir).parent.glob("*/runs/*.json"))
                 if p.parent.parent != Path(results_dir)]
     if dataset_steps is None:  # this experiment's results, or those of another experiment on the same regime
-        references = [json.loads(p.read_text()) for p in sorted(Path(results_dir).glob("reference/*.json"))]
+        references = [read_reference(p) for p in sorted(Path(results_dir).glob("reference/*.json"))]
         same_regime = [r for r in siblings if (r["dataset"].get("recipe") or {}).get("regime") == plan.regime]
         dataset_steps = next((r["dataset"]["steps"] for r in [*results.values(), *references, *same_regime]
                               if (r.get("dataset") or {}).get("steps")), None)
@@ -98,7 +110,7 @@ def experiment_status(plan: ExperimentPlan, results_dir: Path, runs_dir: Path, *
         if same:
             eval_s += [ev["wall_s"] for ev in r["evaluations"].values() if "wall_s" in ev]
     rows = []
-    for spec in planned_runs(plan):
+    for spec in specs.values():
         result = results.get(spec.name)
         labels = {label for label, _ in spec.targets}
         total = total_steps_of(plan, preset, spec.variant, spec.pe, dataset_steps) if dataset_steps else None

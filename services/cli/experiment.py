@@ -1,6 +1,11 @@
 """``corridor experiment data | run | status | report``: the Table 6.3 study of experiments/regimes.toml
 (a regime's dataset, every run of an experiment, how far the study has come, the report from the
-result files alone)."""
+result files alone).
+
+As ``rollout`` does, each command first builds and checks its request (the recipe file, the
+dataset, the result files already there) and maps what is wrong with it to one line and exit code
+2 (1 for a dataset that cannot be read); the work itself is outside that handler, so an error
+there is not worded as a bad input."""
 
 from __future__ import annotations
 
@@ -13,12 +18,13 @@ from experiments.recipes import RECIPES
 from services.cli.options import CheckpointEvery, EvalEnvs, NewDataset, Preset, RayAddress, Recipes, Registry, Results, fail
 from services.errors import message
 
-app = typer.Typer(help="The Table 6.3 study: data regimes, runs, report (experiments/regimes.toml).", no_args_is_help=True)
+app = typer.Typer(help="The Table 6.3 study: data regimes, runs, report (the recipe file, default experiments/regimes.toml).",
+                  no_args_is_help=True)
 
 
 @app.command("data")
 def experiment_data(
-    regime: Annotated[str, typer.Argument(help="a regime of experiments/regimes.toml: expert, mixed, small")],
+    regime: Annotated[str, typer.Argument(help="a regime of the recipe file (--recipes; see its [regimes.NAME] tables)")],
     out: NewDataset,
     address: RayAddress = None,
     registry: Registry = None,
@@ -38,13 +44,16 @@ def experiment_data(
         reg = PolicyRegistry(registry)
         if r.policy != "random":
             reg.card(r.policy)
-        from workers.rollout import roll_out  # lazy: torch and Ray, once the recipe is known to be good
+    except (ValueError, KeyError, OSError) as exc:
+        fail(message(exc), 2)
+    from workers.rollout import roll_out  # lazy: torch and Ray, once the recipe is known to be good
 
+    try:
         result = roll_out(config, registry=reg)
         with TrajectoryDataset.open(out) as ds:
             digest = ds.manifest.sha256()
-    except (ValueError, KeyError, ConnectionError, DatasetExists) as exc:  # --address no running cluster; --out a dataset already
-        fail(message(exc), 2)
+    except (ConnectionError, DatasetExists) as exc:  # --address: no cluster answers there; --out: a dataset already (before Ray)
+        fail(str(exc), 2)
     except DatasetError as exc:
         fail(str(exc))
     typer.echo(f"regime {regime}: {result.episodes} episodes, {result.steps} steps -> {out} (manifest sha256 {digest})")
@@ -53,14 +62,17 @@ def experiment_data(
 def _runner_config(name: str, data: Optional[Path], runs: Optional[Path], results: Path, recipes: Optional[Path], **kw):
     # lazy
     from experiments.recipes import experiment as find_experiment
+    from experiments.report import one_experiment_folder
     from experiments.runner import RunnerConfig
 
     plan = find_experiment(name, recipes or RECIPES)
+    if one_experiment_folder(results):
+        raise ValueError(f"--results: {one_experiment_folder(results)}")
     return RunnerConfig(plan=plan, data=data, runs_dir=runs or Path("runs") / "experiments" / name,
                         results_dir=results / name, **kw)
 
 
-ExperimentName = Annotated[str, typer.Argument(help="an experiment of experiments/regimes.toml: expert, mixed, thesis-optim, small")]
+ExperimentName = Annotated[str, typer.Argument(help="an experiment of the recipe file (--recipes; see its [experiments.NAME] tables)")]
 Runs = Annotated[Optional[Path], typer.Option(help="checkpoints (default runs/experiments/<name>; not committed)")]
 Combos = Annotated[Optional[str], typer.Option(
     help="run only these of the experiment's combinations, in this order: comma-separated VARIANT/PE, e.g. msat/standard,baseline/standard")]
@@ -95,7 +107,7 @@ def experiment_run(
     from datasets import DatasetError
     from experiments.recipes import experiments
     from experiments.report import write_index
-    from experiments.runner import default_parallel, run_experiment
+    from experiments.runner import ClusterCannotRun, default_parallel, prepare_experiment, run_experiment
     from experiments.runs import parse_combos
 
     try:
@@ -104,12 +116,20 @@ def experiment_run(
                                 checkpoint_every=checkpoint_every, combos=parse_combos(combos),
                                 parallel=parallel if parallel is not None else (1 if address else default_parallel()),
                                 address=address, threads=threads, gpus_per_run=gpus_per_run)
-        outcome = run_experiment(config, on_event=lambda msg: typer.echo(msg))
-        write_index(results, experiments(recipes or RECIPES))
-    except (ValueError, KeyError, ConnectionError) as exc:  # ConnectionError: --address is no running cluster
+        plans = experiments(recipes or RECIPES)
+        prepared = prepare_experiment(config)  # the dataset, the result files and reference rows there, the teacher
+    except (ValueError, KeyError, OSError) as exc:
         fail(message(exc), 2)
     except DatasetError as exc:
         fail(str(exc))
+    try:
+        outcome = run_experiment(config, on_event=lambda msg: typer.echo(msg), prepared=prepared)
+    except (ConnectionError, ClusterCannotRun) as exc:  # --address: no running cluster there, or one without the GPUs asked for
+        fail(message(exc), 2)
+    try:
+        write_index(results, plans)
+    except ValueError as exc:  # another experiment's result file is damaged: named, and no report is rewritten
+        fail(message(exc), 2)
     typer.echo((results / name / "report.md").read_text())
     if outcome["failed"]:
         fail(f"{len(outcome['failed'])} run(s) failed: " + "; ".join(f"{k}: {v}" for k, v in outcome["failed"].items()))
@@ -126,7 +146,8 @@ def experiment_status(
     parallel: Annotated[int, typer.Option(min=1, help="runs at once, for the time left")] = 1,
     recipes: Recipes = None,
     data: Annotated[Optional[Path], typer.Option(help="the regime's dataset, for the runs' length where no result of "
-                                                      "the regime says it yet (one experiment only)")] = None,
+                                                      "the regime says it yet, and the one the results must come from "
+                                                      "(one experiment only)")] = None,
 ) -> None:
     """Runs done, running (with their step) and missing; seconds per step measured on this machine; the time left."""
     # lazy
@@ -141,10 +162,11 @@ def experiment_status(
         plans = [find_experiment(name, recipes or RECIPES)] if name else list(experiments(recipes or RECIPES).values())
         if data is not None and len(plans) != 1:
             raise ValueError("--data is one regime's dataset: name the experiment too")
-        steps = Manifest.load(data).total_steps if data is not None else None
+        manifest = Manifest.load(data) if data is not None else None
         for plan in plans:
             status = status_of(plan, results / plan.name, (runs or Path("runs") / "experiments") / plan.name, preset=preset,
-                               parallel=parallel, dataset_steps=steps)
+                               parallel=parallel, dataset_steps=manifest.total_steps if manifest else None,
+                               manifest_sha256=manifest.sha256() if manifest else None)
             typer.echo(format_status(status) + "\n")
     except (ValueError, KeyError, OSError) as exc:
         fail(message(exc), 2)

@@ -101,6 +101,7 @@ def test_run_resume_and_report_from_result_files_alone(regime_data, recipes, pol
     assert grouped["evaluations"]["best"]["seeds"] == best["seeds"]
     again = run_cli(*args, timeout=900)
     assert ": training" not in again.stdout and again.stdout.count("already done") == 3
+    _another_request_is_refused(args, results, recipes, policy_registry, tmp_path)
 
     # the report needs only the result files: remove every checkpoint first
     for ckpt in runs.rglob("model.pt"):
@@ -116,6 +117,87 @@ def test_run_resume_and_report_from_result_files_alone(regime_data, recipes, pol
     for png in ("report.png", "curves.png", "conditioning.png"):
         assert (results / "tiny" / png).read_bytes()[:4] == b"\x89PNG"
     assert "Experiment `tiny`" in (results / "README.md").read_text()
+
+
+def _with(args: list, flag: str, value) -> list:
+    out = list(args)
+    out[out.index(flag) + 1] = value
+    return out
+
+
+def _another_request_is_refused(args, results, recipes, policy_registry, tmp_path):
+    """Over results made by one request, another (other data, preset, episodes, teacher) was told
+    "already done" for every run, exit 0, and would have trained a missing run on its own terms and
+    mixed it in (or overwritten the reference rows). Refused, naming the file and the field, before
+    anything is written."""
+    import shutil
+
+    other_recipes = tmp_path / "other.toml"  # the same regime name, another seed: another dataset
+    other_recipes.write_text(recipes.read_text().replace("seed = 5", "seed = 6"))
+    other = tmp_path / "other-data"
+    run_cli("experiment", "data", "tinymix", "--out", other, "--recipes", other_recipes, "--registry", policy_registry)
+    registry = tmp_path / "registry"
+    shutil.copytree(policy_registry, registry)
+    shutil.copytree(registry / "tiny-expert", registry / "tiny-other")
+    before = {p: p.read_bytes() for p in results.rglob("*") if p.is_file()}
+    first = results / "tiny" / "runs" / "baseline__standard__0.json"
+    for flag, value, field in (("--data", other, "dataset.manifest_sha256 is '"), ("--preset", "cpu", "preset is 'tiny' there, 'cpu'"),
+                               ("--episodes", 4, "evaluations.best.episodes is 3 there, 4 requested"),
+                               ("--registry", registry, None)):
+        refused = _with(args, flag, value)
+        if field is None:  # the results match; the committed teacher row does not
+            refused = _with(refused, "--teacher", "tiny-other")
+            field = "policy_id is 'tiny-expert' there, 'tiny-other' requested (--teacher)"
+            path = results / "tiny" / "reference" / "teacher.json"
+        else:
+            path = first
+        proc = run_cli(*refused, check=False)
+        assert proc.returncode == 2 and "already done" not in proc.stdout and "Traceback" not in proc.stderr, proc.stderr
+        assert proc.stderr.startswith(f"{path}: {field}"), proc.stderr
+    status = ["experiment", "status", "tiny", "--recipes", recipes, "--results", results, "--runs", tmp_path / "runs"]
+    assert "3 of 6 runs done" in run_cli(*status, "--preset", "tiny").stdout
+    proc = run_cli(*status, check=False)  # the default preset, cpu
+    assert proc.returncode == 2 and f"{first}: preset is 'tiny' there, 'cpu' requested" in proc.stderr, proc.stderr
+    proc = run_cli(*status, "--preset", "tiny", "--data", other, check=False)
+    assert proc.returncode == 2 and f"{first}: dataset.manifest_sha256 is" in proc.stderr, proc.stderr
+    # the reference rows alone: a different --episodes was played again over the committed rows
+    alone = tmp_path / "alone"
+    shutil.copytree(results / "tiny" / "reference", alone / "tiny" / "reference")
+    proc = run_cli(*_with(_with(args, "--results", alone), "--episodes", 4), check=False)
+    assert proc.returncode == 2 and proc.stderr.startswith(
+        f"{alone / 'tiny' / 'reference' / 'random.json'}: episodes is 3 there, 4 requested (--episodes)"), proc.stderr
+    assert not (alone / "tiny" / "runs").exists()
+    for path in (alone / "tiny" / "reference").iterdir():
+        assert path.read_bytes() == before[results / "tiny" / "reference" / path.name]
+    assert {p: p.read_bytes() for p in results.rglob("*") if p.is_file()} == before
+
+
+def test_a_request_is_checked_before_any_work(regime_data, recipes, policy_registry, tmp_path):
+    """An altered teacher was found only after the random row had been played, and worded as a bad
+    input like any error of the work; a dataset that records no recipe was run on."""
+    import shutil
+
+    from conftest import write_synthetic
+
+    data, _ = regime_data
+    registry = tmp_path / "registry"
+    shutil.copytree(policy_registry, registry)
+    with open(registry / "tiny-expert" / "policy.pt", "ab") as fh:
+        fh.write(b"altered")
+    results = tmp_path / "results"
+    args = ["experiment", "run", "tiny", "--data", data, "--results", results, "--runs", tmp_path / "runs", "--recipes", recipes,
+            "--preset", "tiny", "--episodes", 3, "--envs", 3, "--eval-workers", 1, "--teacher", "tiny-expert", "--registry", registry]
+    proc = run_cli(*args, check=False)
+    assert proc.returncode == 2 and proc.stderr.startswith(f"{registry / 'tiny-expert' / 'policy.pt'}: SHA-256"), proc.stderr
+    assert not results.exists() and not (tmp_path / "runs").exists()
+    plain = write_synthetic(tmp_path / "plain", [[40, 40]])  # a dataset, but not made by a recipe
+    proc = run_cli(*_with(_with(args, "--data", plain), "--registry", policy_registry), check=False)
+    assert proc.returncode == 2 and proc.stderr.startswith(f"{plain} records no recipe in its manifest: experiment 'tiny' needs "
+                                                           f"the dataset of regime 'tinymix'"), proc.stderr
+    assert not results.exists()
+    (tmp_path / "exp" / "runs").mkdir(parents=True)  # --results naming one experiment's folder, not the root above it
+    proc = run_cli(*_with(args, "--results", tmp_path / "exp"), check=False)
+    assert proc.returncode == 2 and f"{tmp_path / 'exp'} holds runs/ itself: it is one experiment's folder" in proc.stderr
 
 
 def test_status_takes_the_runs_length_from_the_regime_s_dataset(regime_data, recipes, tmp_path):

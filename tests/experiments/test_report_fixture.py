@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
 
 from conftest import run_cli
+from training.config import preset_config
 
 RECIPES = """
 [regimes.r]
@@ -28,7 +30,7 @@ def _result(variant: str, seed: int, returns: list[float]) -> dict:
           "vest_rate": 0.0, "length_mean": 10.0, "returns": returns, "lengths": [10] * len(returns),
           "outcomes": ["death"] * len(returns), "seeds": [11, 12, 13], "target_rtg": 20.0, "wall_s": 1.0}
     return {"experiment": "fixture", "run": f"{variant}__standard__{seed}", "variant": variant, "pe": "standard", "train_seed": seed,
-            "preset": "cpu", "config": {}, "dataset": {"manifest_sha256": "ab" * 32, "recipe": None, "steps": 100, "episodes": 5,
+            "preset": "cpu", "config": dataclasses.asdict(preset_config("cpu", variant=variant, seed=seed)), "dataset": {"manifest_sha256": "ab" * 32, "recipe": None, "steps": 100, "episodes": 5,
                                                         "best_return": 20.0, "return_mean": 10.0},
             "machine": {"cpu": "hand-written"}, "precision": "fp32", "train_wall_s": 1.0, "final_loss": 1.0,
             "checkpoint_sha256": "cd" * 32, "curve": [[10, 2.0], [20, 1.5]], "evaluations": {"best": ev}}
@@ -98,3 +100,58 @@ def test_too_few_runs_or_a_constant_loss_give_no_correlation(tmp_path):
     rows.append({"late_loss": 0.9, "return": None})  # a run without its evaluation does not count
     assert loss_return_correlation(rows) is None
     assert loss_return_correlation([{"late_loss": 0.5, "return": float(i)} for i in range(6)]) is None  # constant loss
+
+
+TWO = RECIPES + """
+[experiments.later]
+regime = "r"
+combos = ["baseline/standard"]
+seeds = 1
+"""
+
+
+def _two_experiments(tmp_path):
+    recipes = tmp_path / "regimes.toml"
+    recipes.write_text(TWO)
+    results = tmp_path / "results"
+    for experiment in ("fixture", "later"):
+        (results / experiment / "runs").mkdir(parents=True)
+        r = {**_result("baseline", 0, [1.0, 2.0, 3.0]), "experiment": experiment}
+        (results / experiment / "runs" / "baseline__standard__0.json").write_text(json.dumps(r))
+    run_cli("experiment", "report", "--results", results, "--recipes", recipes)
+    return recipes, results
+
+
+@pytest.mark.parametrize("damage, field", [
+    (lambda text: text[: len(text) // 2], "not a readable result file"),
+    (lambda text: json.dumps({k: v for k, v in json.loads(text).items() if k != "evaluations"}), "no field evaluations"),
+    (lambda text: json.dumps({**json.loads(text), "preset": "tiny"}), "preset is 'tiny' there, 'cpu' in baseline__standard__0.json"),
+    (lambda text: json.dumps({**json.loads(text), "dataset": {**json.loads(text)["dataset"], "manifest_sha256": "ef" * 32}}),
+     "dataset.manifest_sha256 is"),
+    (lambda text: text.replace("[11, 12, 13]", "[11, 12, 14]"), "evaluations.best.seeds differ from baseline__standard__0.json's"),
+])
+def test_a_damaged_or_mismatched_result_is_named_and_no_report_is_rewritten(tmp_path, damage, field):
+    """A truncated file printed only the JSON error, a missing key only `evaluations`, other episodes an
+    assertion's traceback; and the reports of the experiments before the bad one were rewritten."""
+    recipes, results = _two_experiments(tmp_path)
+    bad = results / "later" / "runs" / "msat__standard__0.json"
+    bad.write_text(damage(json.dumps({**_result("msat", 0, [1.0, 2.0, 3.0]), "experiment": "later"})))
+    (results / "fixture" / "report.md").write_text("as it was\n")
+    (results / "README.md").write_text("as it was\n")
+    proc = run_cli("experiment", "report", "--results", results, "--recipes", recipes, check=False)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.startswith(f"{bad}: {field}"), proc.stderr
+    assert (results / "fixture" / "report.md").read_text() == "as it was\n"
+    assert (results / "README.md").read_text() == "as it was\n"
+
+
+def test_a_results_root_holding_no_experiment_is_refused_and_an_experiment_folder_points_to_its_parent(tmp_path):
+    """An empty folder gave an empty README and exit 0; an experiment's folder a stray README in it."""
+    recipes, results = _two_experiments(tmp_path)
+    (tmp_path / "empty").mkdir()
+    proc = run_cli("experiment", "report", "--results", tmp_path / "empty", "--recipes", recipes, check=False)
+    assert proc.returncode == 2 and f"{tmp_path / 'empty'} holds none of the experiments fixture, later" in proc.stderr, proc.stderr
+    assert not (tmp_path / "empty" / "README.md").exists()
+    proc = run_cli("experiment", "report", "--results", results / "fixture", "--recipes", recipes, check=False)
+    assert proc.returncode == 2 and f"the results root is the folder above it, {results}" in proc.stderr, proc.stderr
+    assert not (results / "fixture" / "README.md").exists()

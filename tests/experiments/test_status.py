@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 
@@ -11,16 +12,20 @@ from experiments.recipes import ExperimentPlan
 from experiments.runner import RunnerConfig
 from experiments.runs import PROGRESS_FILE, parse_combos, planned_runs
 from experiments.status import experiment_status, format_status, this_machine
+from training.config import preset_config
 
 PLAN = ExperimentPlan(name="demo", regime="expert", combos=(("baseline", "standard"), ("msat", "standard")), seeds=2,
                       extra_targets=(29.0,))
 DATASET_STEPS = 6_400  # cpu preset: batch 64, 1 epoch -> 100 optimizer steps per run
 
 
-def _result(variant: str, seed: int, labels, wall_s: float, machine: dict) -> dict:
-    return {"variant": variant, "pe": "standard", "train_seed": seed, "train_wall_s": wall_s, "curve": [[10, 1.0], [100, 0.5]],
-            "machine": machine, "dataset": {"steps": DATASET_STEPS},
-            "evaluations": {label: {"wall_s": 20.0, "returns": [1.0]} for label in labels}}
+def _result(variant: str, seed: int, labels, wall_s: float, machine: dict, preset: str = "cpu") -> dict:
+    config = dataclasses.asdict(preset_config(preset, variant=variant, pe="standard", seed=seed))
+    return {"experiment": "demo", "run": f"{variant}__standard__{seed}", "variant": variant, "pe": "standard", "train_seed": seed,
+            "preset": preset, "config": config, "train_wall_s": wall_s, "curve": [[10, 1.0], [100, 0.5]],
+            "machine": machine, "dataset": {"steps": DATASET_STEPS, "manifest_sha256": "ab" * 32},
+            "evaluations": {label: {"wall_s": 20.0, "returns": [1.0], "episodes": 1, "outcomes": ["death"], "seeds": [7],
+                                    "target_rtg": 20.0} for label in labels}}
 
 
 def test_states_rates_and_time_left(tmp_path):
@@ -160,3 +165,33 @@ def test_a_recipe_file_that_is_missing_or_not_toml_is_named(tmp_path):
     (tmp_path / "bad.toml").write_text("x = [\n")
     with pytest.raises(ValueError, match=f"{tmp_path / 'bad.toml'}: not a valid recipe file"):
         experiments(tmp_path / "bad.toml")
+
+
+def test_a_result_of_another_request_is_refused_naming_the_file_and_the_field(tmp_path):
+    """`status --preset tiny` over cpu results counted them all as done; so did the runner, over another dataset."""
+    results, runs = tmp_path / "results", tmp_path / "runs"
+    (results / "runs").mkdir(parents=True)
+    path = results / "runs" / "baseline__standard__0.json"
+    path.write_text(json.dumps(_result("baseline", 0, ["best", "29"], 50.0, this_machine())))
+    assert experiment_status(PLAN, results, runs, preset="cpu")["counts"]["done"] == 1
+    with pytest.raises(ValueError, match=f"^{path}: preset is 'cpu' there, 'tiny' requested"):
+        experiment_status(PLAN, results, runs, preset="tiny")
+    with pytest.raises(ValueError, match=f"^{path}: dataset.manifest_sha256 is '{'ab' * 32}' there, '{'cd' * 32}' requested"):
+        experiment_status(PLAN, results, runs, manifest_sha256="cd" * 32)
+    other = ExperimentPlan(name="demo", regime="expert", combos=PLAN.combos, seeds=2, overrides=(("learning_rate", 5e-3),))
+    with pytest.raises(ValueError, match=f"^{path}: config.learning_rate is 0.001 there, 0.005 requested"):
+        experiment_status(other, results, runs)
+
+
+@pytest.mark.parametrize("damage, field", [
+    (lambda text: text[: len(text) // 2], "not a readable result file"),
+    (lambda text: json.dumps({k: v for k, v in json.loads(text).items() if k != "evaluations"}), "no field evaluations"),
+    (lambda text: json.dumps({**json.loads(text), "evaluations": {"best": {"returns": [1.0]}}}), "no field evaluations.best.episodes"),
+])
+def test_a_damaged_result_file_is_named_with_its_field(tmp_path, damage, field):
+    results, runs = tmp_path / "results", tmp_path / "runs"
+    (results / "runs").mkdir(parents=True)
+    path = results / "runs" / "baseline__standard__0.json"
+    path.write_text(damage(json.dumps(_result("baseline", 0, ["best"], 50.0, this_machine()))))
+    with pytest.raises(ValueError, match=f"^{path}: {field}"):
+        experiment_status(PLAN, results, runs)
