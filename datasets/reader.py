@@ -23,7 +23,7 @@ import hdf5plugin  # noqa: F401  (registers the compression filters for reading)
 import numpy as np
 
 from datasets.errors import ShardError
-from datasets.manifest import FORMAT_VERSION, Manifest, ShardEntry, sha256_of
+from datasets.manifest import SUPPORTED_VERSIONS, Manifest, ShardEntry, sha256_of
 from datasets.schema import EPISODE_FIELDS, OPTIONAL_EPISODE_FIELDS, STEP_FIELDS, STEP_NBYTES
 
 log = logging.getLogger(__name__)
@@ -92,9 +92,9 @@ class _Shard:
 
     def _check_version(self) -> None:
         version = self.h5.attrs.get("format_version")
-        if version is not None and int(version) > FORMAT_VERSION:
-            raise ShardError(self.path, f"format version {int(version)} is newer than this corridor reads "
-                                        f"(version {FORMAT_VERSION}); read it with a newer corridor")
+        if version is not None and int(version) not in SUPPORTED_VERSIONS:
+            raise ShardError(self.path, f"format version {int(version)}: this corridor reads versions "
+                                        f"{list(SUPPORTED_VERSIONS)} (a newer version needs a newer corridor)")
 
     def _check_schema(self) -> None:
         for group, fields in (("steps", STEP_FIELDS), ("episodes", EPISODE_FIELDS)):

@@ -24,7 +24,7 @@ import numpy as np
 
 from datasets.errors import DatasetError, DatasetExists, ShardError
 from datasets.manifest import FORMAT_VERSION, MANIFEST_NAME, SHARD_NAME_RE, Manifest, ShardEntry, check_shard_name, sha256_of
-from datasets.reader import TrajectoryDataset, _Shard
+from datasets.reader import _Shard
 from datasets.schema import (
     ACTION_NVEC,
     DEFAULT_CODEC,
@@ -129,6 +129,20 @@ def _open_closed_shard(path: Path) -> tuple[ShardInfo, np.ndarray]:
 def read_closed_shard(path: Path) -> ShardInfo:
     """The :class:`ShardInfo` of a shard a writer closed but nobody committed (see :func:`_open_closed_shard`)."""
     return _open_closed_shard(path)[0]
+
+
+def _committed_episode_ids(directory: Path, listed: set[str]) -> set[int]:
+    """The episode ids of the listed shards, read from their ``/episodes/id`` alone (recovery runs at
+    every server start: it must not read whole shards). A listed shard that cannot be read gives none;
+    the readers and ``verify`` name it."""
+    ids: set[int] = set()
+    for name in listed:
+        try:
+            with h5py.File(directory / name, "r") as h5:
+                ids.update(h5["episodes/id"][()].tolist())
+        except (OSError, KeyError):
+            continue
+    return ids
 
 
 def _set_aside(path: Path, suffix: str, reason: str) -> Path:
@@ -391,8 +405,7 @@ class DatasetWriter:
         with hold_writers_lock(directory, exclusive=True, wait_s=wait_s):
             remove_all_temporaries(directory)
             listed = {s.file for s in writer.manifest.shards}
-            with TrajectoryDataset.open(directory, strict=False) as committed:
-                seen = set(committed.episode_ids.tolist())
+            seen = _committed_episode_ids(directory, listed)
             adopted = []
             for path in sorted(directory.glob("shard-*.h5")):
                 if path.name in listed or not SHARD_NAME_RE.match(path.name):

@@ -8,6 +8,7 @@ without the server's settings).
 
 from __future__ import annotations
 
+import os
 import re
 import secrets
 from pathlib import Path
@@ -121,6 +122,9 @@ def load_settings(**overrides) -> Settings:
     def name(field: str) -> str:
         return f"--{field.replace('_', '-')}" if field in overrides else f"CORRIDOR_{field.upper()}"
 
+    if os.environ.get("RAY_AUTH_TOKEN", "").lower().startswith(PLACEHOLDER_TOKEN_PREFIX):  # Ray's own variable, read by ray.init
+        raise ValueError(f"bad settings: RAY_AUTH_TOKEN starts with {PLACEHOLDER_TOKEN_PREFIX!r}, an example's placeholder: "
+                         f"replace it with the cluster's token (`ray get-auth-token` on the head)")
     try:
         return Settings(**overrides)
     except ValidationError as exc:

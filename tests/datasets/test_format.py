@@ -426,18 +426,20 @@ def test_info_on_a_shard_with_fewer_start_rows_is_a_skipped_shard_not_a_tracebac
     assert f"SKIPPED      {bad}: episode table: /episodes/start has 2 rows, /episodes/id 3" in proc.stdout
 
 
-def test_a_shard_of_a_newer_format_version_is_refused_in_one_line_naming_both_versions(tmp_path):
+@pytest.mark.parametrize("version", [FORMAT_VERSION + 1, 0])
+def test_a_shard_of_an_unknown_format_version_is_refused_in_one_line_naming_the_versions(tmp_path, version):
+    """The same rule as the manifest's: only the versions this corridor reads (a newer one, or one before the first)."""
     directory = write_synthetic(tmp_path / "d", [[5]])
     shard = directory / "shard-000000.h5"
     with h5py.File(shard, "r") as f:
         assert f.attrs["format_version"] == FORMAT_VERSION
     with h5py.File(shard, "r+") as f:
-        f.attrs["format_version"] = FORMAT_VERSION + 1
+        f.attrs["format_version"] = version
     _relist(directory)
     with pytest.raises(ShardError) as exc:
         TrajectoryDataset.open(directory)
-    assert str(exc.value) == (f"{shard}: format version {FORMAT_VERSION + 1} is newer than this corridor reads "
-                              f"(version {FORMAT_VERSION}); read it with a newer corridor")
+    assert str(exc.value) == (f"{shard}: format version {version}: this corridor reads versions [{FORMAT_VERSION}] "
+                              f"(a newer version needs a newer corridor)")
 
 
 def _closed_shard(directory, slot, lengths):

@@ -136,22 +136,14 @@ def test_a_draw_that_is_refused_is_drawn_again_among_those_that_are_not(tmp_path
 
 
 def test_refused_draws_keep_the_random_stream_of_the_committed_runs(tmp_path):
-    """Refused draws are redrawn in whole rounds, as every committed run was trained: the same seed gives
-    the same windows as that rule written out here (so a study run retrained from its recipe matches)."""
+    """Refused draws are redrawn as every committed run was trained: the same seed gives the windows the
+    sampler of 3d53178 gave on this dataset (whose draws below step 3 are refused at K = 10), so a study
+    run retrained from its recipe matches."""
     directory = write_synthetic(tmp_path / "d", [[3, 12, 5, 2, 9]])
     with TrajectoryDataset.open(directory) as ds:
-        ends, K, n = ds.episode_ends, 10, 16
-        rng = np.random.default_rng(3)
-        expected = np.empty(0, np.int64)
-        for _ in range(2):  # two batches
-            got = np.empty(0, np.int64)
-            while len(got) < n:
-                idx = rng.integers(0, ds.num_steps - K, size=n)
-                s = np.minimum(ends[np.searchsorted(ends, idx, side="right")], idx + K) - K
-                got = np.concatenate([got, s[s >= 0]])
-            expected = np.concatenate([expected, got[:n]])
-        sampler = ContextWindowSampler(ds, K, batch_size=n, seed=3)
-        assert (expected < 0).sum() == 0 and np.array_equal(np.concatenate([sampler.sample().starts, sampler.sample().starts]), expected)
+        sampler = ContextWindowSampler(ds, 10, batch_size=16, seed=3)
+        assert sampler.sample().starts.tolist() == [10, 3, 4, 3, 10, 10, 5, 5, 5, 5, 5, 5, 3, 5, 10, 5]
+        assert sampler.sample().starts.tolist() == [10, 5, 5, 5, 5, 5, 10, 5, 10, 12, 10, 5, 5, 10, 5, 5]
 
 
 def test_a_dataset_that_accepts_one_draw_in_hundreds_still_samples_at_once(tmp_path):

@@ -160,6 +160,10 @@ def test_bad_server_settings_are_one_line_naming_the_variable_and_never_the_toke
             proc = run_cli(*args, check=False, env={**env, "CORRIDOR_TOKENS": tokens})
             one_line_refusal(proc, expected)
             assert secret not in proc.stderr + proc.stdout
+    placeholder = "replace-me-with-a-random-ray-cluster-token"  # deploy/k8s/examples/secret-ray-auth-token.yaml's
+    proc = run_cli("serve", check=False, env={**env, "RAY_AUTH_TOKEN": placeholder})
+    one_line_refusal(proc, "bad settings: RAY_AUTH_TOKEN starts with 'replace-me', an example's placeholder")
+    assert placeholder not in proc.stderr + proc.stdout
 
 
 def test_policies_names_a_malformed_card(tmp_path):
