@@ -305,7 +305,8 @@ def _plots(results_dir: Path, plan: ExperimentPlan, summary: dict) -> None:
                 ax.axhline(summary["reference"][key]["return_mean"], color=style[0], linestyle=style[1], label=key)
         ax.set_ylabel("evaluation return (SF units)")
         ax.set_title(f"{summary['experiment']}: target = data's best return")
-        ax.legend()
+        if ax.get_legend_handles_labels()[0]:  # the reference lines, when the experiment has its rows
+            ax.legend()
         fig.tight_layout()
         fig.savefig(results_dir / "report.png", dpi=100)
         plt.close(fig)

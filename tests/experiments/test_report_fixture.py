@@ -8,6 +8,8 @@ import json
 import pytest
 
 from conftest import run_cli
+from experiments.recipes import experiments
+from experiments.report import write_index
 from training.config import preset_config
 
 RECIPES = """
@@ -110,7 +112,7 @@ seeds = 1
 """
 
 
-def _two_experiments(tmp_path):
+def _two_experiments(tmp_path, cli: bool = True):
     recipes = tmp_path / "regimes.toml"
     recipes.write_text(TWO)
     results = tmp_path / "results"
@@ -118,29 +120,48 @@ def _two_experiments(tmp_path):
         (results / experiment / "runs").mkdir(parents=True)
         r = {**_result("baseline", 0, [1.0, 2.0, 3.0]), "experiment": experiment}
         (results / experiment / "runs" / "baseline__standard__0.json").write_text(json.dumps(r))
-    run_cli("experiment", "report", "--results", results, "--recipes", recipes)
+    if cli:
+        run_cli("experiment", "report", "--results", results, "--recipes", recipes)
+    else:
+        write_index(results, experiments(recipes))
     return recipes, results
 
 
+def _damage_the_later_experiment(results, damage):
+    bad = results / "later" / "runs" / "msat__standard__0.json"
+    bad.write_text(damage(json.dumps({**_result("msat", 0, [1.0, 2.0, 3.0]), "experiment": "later"})))
+    (results / "fixture" / "report.md").write_text("as it was\n")
+    (results / "README.md").write_text("as it was\n")
+    return bad
+
+
+def test_a_damaged_result_is_one_line_exit_2_and_no_report_is_rewritten(tmp_path):
+    """A truncated file printed only the JSON error; and the reports of the experiments before the bad
+    one were rewritten."""
+    recipes, results = _two_experiments(tmp_path)
+    bad = _damage_the_later_experiment(results, lambda text: text[: len(text) // 2])
+    proc = run_cli("experiment", "report", "--results", results, "--recipes", recipes, check=False)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.startswith(f"{bad}: not a readable result file"), proc.stderr
+    assert (results / "fixture" / "report.md").read_text() == "as it was\n"
+    assert (results / "README.md").read_text() == "as it was\n"
+
+
 @pytest.mark.parametrize("damage, field", [
-    (lambda text: text[: len(text) // 2], "not a readable result file"),
     (lambda text: json.dumps({k: v for k, v in json.loads(text).items() if k != "evaluations"}), "no field evaluations"),
     (lambda text: json.dumps({**json.loads(text), "preset": "tiny"}), "preset is 'tiny' there, 'cpu' in baseline__standard__0.json"),
     (lambda text: json.dumps({**json.loads(text), "dataset": {**json.loads(text)["dataset"], "manifest_sha256": "ef" * 32}}),
      "dataset.manifest_sha256 is"),
     (lambda text: text.replace("[11, 12, 13]", "[11, 12, 14]"), "evaluations.best.seeds differ from baseline__standard__0.json's"),
 ])
-def test_a_damaged_or_mismatched_result_is_named_and_no_report_is_rewritten(tmp_path, damage, field):
-    """A truncated file printed only the JSON error, a missing key only `evaluations`, other episodes an
-    assertion's traceback; and the reports of the experiments before the bad one were rewritten."""
-    recipes, results = _two_experiments(tmp_path)
-    bad = results / "later" / "runs" / "msat__standard__0.json"
-    bad.write_text(damage(json.dumps({**_result("msat", 0, [1.0, 2.0, 3.0]), "experiment": "later"})))
-    (results / "fixture" / "report.md").write_text("as it was\n")
-    (results / "README.md").write_text("as it was\n")
-    proc = run_cli("experiment", "report", "--results", results, "--recipes", recipes, check=False)
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
-    assert proc.stderr.startswith(f"{bad}: {field}"), proc.stderr
+def test_a_mismatched_result_is_named_with_its_field_and_no_report_is_rewritten(tmp_path, damage, field):
+    """A missing key printed only `evaluations`, other episodes an assertion's traceback (in process: the
+    CLI's mapping of this ValueError to one line and exit 2 is the test above)."""
+    _, results = _two_experiments(tmp_path, cli=False)
+    bad = _damage_the_later_experiment(results, damage)
+    with pytest.raises(ValueError) as exc:
+        write_index(results, experiments(tmp_path / "regimes.toml"))
+    assert str(exc.value).startswith(f"{bad}: {field}"), exc.value
     assert (results / "fixture" / "report.md").read_text() == "as it was\n"
     assert (results / "README.md").read_text() == "as it was\n"
 
