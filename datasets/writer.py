@@ -405,11 +405,10 @@ class DatasetWriter:
         with hold_writers_lock(directory, exclusive=True, wait_s=wait_s):
             remove_all_temporaries(directory)
             listed = {s.file for s in writer.manifest.shards}
-            seen = _committed_episode_ids(directory, listed)
+            candidates = [p for p in sorted(directory.glob("shard-*.h5")) if p.name not in listed and SHARD_NAME_RE.match(p.name)]
+            seen = _committed_episode_ids(directory, listed) if candidates else set()  # read only when there is a shard to adopt
             adopted = []
-            for path in sorted(directory.glob("shard-*.h5")):
-                if path.name in listed or not SHARD_NAME_RE.match(path.name):
-                    continue
+            for path in candidates:
                 try:
                     info, ids = _open_closed_shard(path)
                 except ShardError as exc:

@@ -66,8 +66,8 @@ def _runner_config(name: str, data: Optional[Path], runs: Optional[Path], result
     from experiments.runner import RunnerConfig
 
     plan = find_experiment(name, recipes or RECIPES)
-    if one_experiment_folder(results):
-        raise ValueError(f"--results: {one_experiment_folder(results)}")
+    if why := one_experiment_folder(results):
+        raise ValueError(f"--results: {why}")
     return RunnerConfig(plan=plan, data=data, runs_dir=runs or Path("runs") / "experiments" / name,
                         results_dir=results / name, **kw)
 

@@ -706,14 +706,19 @@ def test_dockerfile_copy_sources_exist_and_are_not_ignored():
                     assert rel in context, f"COPY {source}: {rel} is excluded by deploy/Dockerfile.dockerignore"
 
 
-def pyproject_packages() -> list[str]:
-    """The top-level packages that pyproject.toml's [tool.setuptools.packages.find] include installs."""
+def setuptools_config() -> dict:
+    """pyproject.toml's [tool.setuptools] table."""
     try:
         import tomllib
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib
 
-    include = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    return tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+
+
+def pyproject_packages() -> list[str]:
+    """The top-level packages that pyproject.toml's [tool.setuptools.packages.find] include installs."""
+    include = setuptools_config()["packages"]["find"]["include"]
     packages = []
     for pattern in include:
         name = pattern.removesuffix("*")
@@ -726,12 +731,7 @@ def pyproject_packages() -> list[str]:
 def test_package_data_globs_match_files():
     """What the image's non-editable install carries besides modules: every package-data glob of
     pyproject.toml names files that exist (one that matches nothing hides a missing file)."""
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # Python 3.10
-        import tomli as tomllib
-
-    data = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"].get("package-data", {})
+    data = setuptools_config().get("package-data", {})
     for package, patterns in data.items():
         assert package in pyproject_packages(), f"package-data {package}: not a package pyproject.toml installs"
         for pattern in patterns:
