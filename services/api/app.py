@@ -21,7 +21,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import compile_path
 
 from services.api import routes
-from services.api.deps import credentials_of, error_detail, scope_of, submit_admitted, unparsable_because
+from services.api.deps import credentials_of, dataset_not_written_by, error_detail, scope_of, submit_admitted, unparsable_because
 from services.api.routes.evaluations import evaluation_params
 from services.api.schemas import EvaluationRequest
 from services.catalog import Catalog
@@ -219,6 +219,9 @@ def recover_dataset(store: Store, job: dict) -> None:
 
     out = Path(job["params"]["out"])
     if "recovered_shards" in (job["progress"] or {}) or not (out / "manifest.json").is_file():
+        return
+    if (not_its := dataset_not_written_by(store, job)) is not None:  # nothing of it to recover, nor to count
+        log.info("rollout %s: no recovery: %s", job["id"], not_its)
         return
     try:
         writer, adopted = DatasetWriter.recover(out)

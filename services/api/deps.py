@@ -207,6 +207,26 @@ def active_names(store: Store, kind: str, key: str) -> set[str]:
     return {j["params"]["request"][key] for state in ACTIVE for j in store.jobs(kind, state=state, limit=10_000)}
 
 
+def dataset_not_written_by(store: Store, job: dict) -> str | None:
+    """Why the dataset named in rollout ``job`` is not the one that job (or a rollout it continues)
+    wrote, or None if it is. A rollout cancelled or interrupted before it started frees its dataset's
+    name, so another rollout may have written a dataset of that name since: the writer of what is on
+    disk is the newest rollout of that name that started."""
+    name = job["params"]["request"]["dataset"]
+    chain, link = [], job
+    while link is not None and link["id"] not in chain:
+        chain.append(link["id"])
+        link = store.job(link["params"]["continues"], "rollout") if link["params"].get("continues") else None
+    started = [j for j in store.jobs("rollout", limit=10_000) if j["params"]["request"]["dataset"] == name and j["started"]]
+    writer = max(started, key=lambda j: j["started"], default=None)
+    own = "it never started" if not job["started"] else "it wrote an earlier dataset of that name"
+    if writer is None:
+        return f"no rollout of this server wrote dataset {name!r} ({own})"
+    if writer["id"] not in chain:
+        return f"dataset {name!r} is rollout {writer['id']}'s ({own})"
+    return None
+
+
 def submit_admitted(jobs: JobManager, store: Store, settings: Settings, kind: str, params: dict, **submit) -> str:
     """Admit (``limits.admit_job``: Busy when the queue is full) and submit under one lock, so two
     requests, or a request and a schedule firing, cannot both take the queue's last place."""
@@ -255,9 +275,10 @@ def job_routes(router: APIRouter, kind: str, collection: str, view: Callable[[di
 
     @router.delete(f"/v1/{collection}/{{job_id}}", name=f"cancel_{kind}", responses=errors(401, 403, 404, 409, 422))
     def cancel_job(job_id: JobId, store: StoreDep, jobs: JobsDep, caller: WriteCaller) -> dict:
-        """Cancel a queued or running job: a rollout commits its whole episodes, a training keeps a
-        checkpoint, an evaluation is stopped. Only the token that submitted the job may (403); a job
-        that has ended already is a 409 saying how."""
+        """Cancel a queued or running job: a rollout commits its whole episodes (its dataset stays,
+        and may be continued), a training stops and its run goes (never registered: the name is free
+        again), an evaluation is stopped. Only the token that submitted the job may (403); a job that
+        has ended already is a 409 saying how."""
         job = store.job(job_id, kind)
         state = view(job)["state"]  # 404 if there is none
         check_owner(f"{kind} job {job_id}", job["owner"], caller, "cancel")

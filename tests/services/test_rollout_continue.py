@@ -36,7 +36,16 @@ def test_an_interrupted_rollout_continues_into_its_dataset_keeping_what_it_commi
                 old_ids = set(ds.episode_ids.tolist())
             r = c.post(f"/v1/rollouts/{first['id']}/continue")
             assert r.status_code == 202, r.text
+            # behind it in the queue (one job runs at a time): a rollout cancelled before it started frees
+            # its dataset's name, and another rollout then writes a dataset of that name
+            small = {"policy": "random", "steps": 40, "workers": 0, "envs_per_worker": 2}
+            unstarted = c.post("/v1/rollouts", json={"dataset": "taken", **small}).json()["id"]
+            assert c.delete(f"/v1/rollouts/{unstarted}").json()["error"] == "cancelled before it started"
+            writer = c.post("/v1/rollouts", json={"dataset": "taken", **small}).json()["id"]
             done = wait_for(c, f"/v1/rollouts/{r.json()['id']}")
+            assert wait_for(c, f"/v1/rollouts/{writer}")["state"] == "succeeded"
+            refused = c.post(f"/v1/rollouts/{unstarted}/continue")  # nothing of that dataset is the cancelled one's
+            assert refused.status_code == 409 and f"dataset 'taken' is rollout {writer}'s" in refused.text, refused.text
             assert done["state"] == "succeeded" and done["dataset"] == "cont", done
             assert done["steps"] >= 6000 and done["steps_written"] >= done["steps"]
             again = c.post(f"/v1/rollouts/{first['id']}/continue")  # once only

@@ -4,8 +4,8 @@ one into its dataset, and list, get and cancel rollouts."""
 from fastapi import APIRouter
 from pydantic import ValidationError
 
-from services.api.deps import (CatalogDep, JobId, JobsDep, SettingsDep, StoreDep, WriteCaller, active_names, check_owner, errors,
-                               job_routes, job_view, submit_named)
+from services.api.deps import (CatalogDep, JobId, JobsDep, SettingsDep, StoreDep, WriteCaller, active_names, check_owner,
+                               dataset_not_written_by, errors, job_routes, job_view, submit_named)
 from services.api.schemas import RolloutRequest
 from services.errors import Conflict, Invalid
 from services.limits import check_rollout
@@ -67,6 +67,8 @@ def continue_rollout(job_id: JobId, settings: SettingsDep, catalog: CatalogDep, 
     except Invalid as exc:
         raise Conflict(stale + str(exc)) from None
     catalog.dataset_path(req.dataset)  # 404 if it never got a manifest
+    if (not_its := dataset_not_written_by(store, job)) is not None:
+        raise Conflict(f"rollout {job_id} has nothing to continue: {not_its}")
     params = {**job["params"], "continues": job_id}
     new_id = submit_named(jobs, store, settings, "rollout", params, None, f"a rollout into dataset {req.dataset!r}",
                           lambda: req.dataset in active_names(store, "rollout", "dataset"), owner=owner,
