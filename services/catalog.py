@@ -226,8 +226,18 @@ class Catalog:
             raise Invalid(f"{name!r} is {model['kind']}, not a Decision Transformer", field="model")
         from training.train import load_model_cached  # lazy: keeps start-up fast
 
-        dt, _ = load_model_cached(self.models_dir / name / "model.pt")
+        with self.loading(name):
+            dt, _ = load_model_cached(self.models_dir / name / "model.pt")
         return dt, model["card"]
+
+    @contextlib.contextmanager
+    def loading(self, name: str):
+        """Around loading model ``name``'s stored weights (a checkpoint, an exported policy): a file
+        that is missing or is not one is Unreadable, naming it relative to the home."""
+        try:
+            yield
+        except (OSError, ValueError) as exc:
+            raise Unreadable(f"model {name!r} cannot be loaded: {self.relative(str(exc))}") from None
 
 
 def _names_holding(folder: Path, file: str) -> list[str]:

@@ -148,16 +148,21 @@ class JobManager:
         return job_id
 
     def cancel(self, job_id: str) -> dict:
+        """A queued job is cancelled at once (and ``on_finished`` runs for it, as for any job that
+        ends: a resumed training's name is freed); a running one is asked to stop, or killed."""
+        never_started = False
         with self._lock:
             running = self._running.get(job_id)
             if running is None:
-                self.store.finish_job(job_id, "cancelled", error="cancelled before it started")
+                never_started = self.store.finish_job(job_id, "cancelled", error="cancelled before it started")
             else:
                 running.cancelled = True
                 if running.kind in COOPERATIVE:
                     running.actor.cancel.remote()
                 else:
                     ray.kill(running.actor, no_restart=True)
+        if never_started:
+            self._after(job_id)
         self._wake.set()
         return self.store.job(job_id)
 
@@ -279,13 +284,17 @@ class JobManager:
             with self._lock:
                 self._running.pop(job_id, None)
             self._kill(job_id, running)
+        self._after(job_id)
+        self._wake.set()
+
+    def _after(self, job_id: str) -> None:
+        """``on_finished`` for a job that has just ended (its failure is logged, never raised)."""
         job = self.store.job(job_id)
         if self.on_finished is not None and job is not None:
             try:
                 self.on_finished(job, job.get("result") or {})
             except Exception:  # noqa: BLE001
                 log.exception("after job %s", job_id)
-        self._wake.set()
 
     @staticmethod
     def _kill(job_id: str, running: _Running) -> None:

@@ -84,9 +84,10 @@ class Scheduler:
         """Housekeeping (e.g. expiring idle sessions) on the same scheduler."""
         self._aps.add_job(func, IntervalTrigger(seconds=seconds, timezone=UTC), id=job_id, replace_existing=True)
 
-    def add(self, spec: dict, owner: str | None = None) -> dict:
+    def add(self, spec: dict, owner: str | None = None, admit: Callable[[int], None] | None = None) -> dict:
+        """Store and start a schedule; ``admit(schedules existing)`` may refuse it (``Store.add_schedule``)."""
         trigger_for(spec, time.time(), must_fire=True)  # refuse a bad trigger before storing it
-        schedule_id = self.store.add_schedule(spec, time.time(), owner)
+        schedule_id = self.store.add_schedule(spec, time.time(), owner, admit)
         schedule = self.store.schedule(schedule_id)
         self._add(schedule)
         return schedule

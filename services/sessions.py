@@ -140,7 +140,8 @@ class Sessions:
         once per model version and shared by its sessions (``load_model_cached`` / ``load_net_cached``)."""
         self.expire()
         source, facts = self.catalog.source(name, seed=seed, greedy=greedy, target_rtg=target_rtg)
-        policy = source(1)
+        with self.catalog.loading(name):
+            policy = source(1)
         policy.reset(0)
         target = facts.get("target_rtg")
         now = self.clock()

@@ -15,6 +15,7 @@ import threading
 import time
 import uuid
 from pathlib import Path
+from typing import Callable
 
 ACTIVE = ("queued", "running")
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled", "interrupted")
@@ -88,13 +89,15 @@ class Store:
             c.execute(f"UPDATE jobs SET {', '.join(cols)} WHERE id = ?", (*vals, job_id))
 
     def finish_job(self, job_id: str, state: str, *, result: dict | None = None, error: str | None = None,
-                   progress: dict | None = None) -> None:
-        """Final state, unless the job already has one (a cancel that raced a finish keeps the first)."""
+                   progress: dict | None = None) -> bool:
+        """Final state, unless the job already has one (a cancel that raced a finish keeps the first);
+        -> whether this call gave it."""
         with self._conn() as c:
-            c.execute("UPDATE jobs SET state = ?, result = COALESCE(?, result), error = ?, progress = COALESCE(?, progress), "
-                      "finished = ? WHERE id = ? AND state IN ('queued', 'running')",
-                      (state, None if result is None else json.dumps(result), error,
-                       None if progress is None else json.dumps(progress), time.time(), job_id))
+            updated = c.execute("UPDATE jobs SET state = ?, result = COALESCE(?, result), error = ?, progress = COALESCE(?, progress), "
+                                "finished = ? WHERE id = ? AND state IN ('queued', 'running')",
+                                (state, None if result is None else json.dumps(result), error,
+                                 None if progress is None else json.dumps(progress), time.time(), job_id))
+            return updated.rowcount == 1
 
     def job(self, job_id: str, kind: str | None = None) -> dict | None:
         with self._conn() as c:
@@ -132,9 +135,15 @@ class Store:
         return [_job(r) for r in rows]
 
     # --- schedules ------------------------------------------------------------------------------
-    def add_schedule(self, spec: dict, start: float, owner: str | None = None) -> str:
+    def add_schedule(self, spec: dict, start: float, owner: str | None = None,
+                     admit: Callable[[int], None] | None = None) -> str:
+        """Store a schedule; ``admit(schedules existing)`` raises to refuse it. The count and the
+        insert are one transaction, so concurrent requests (or servers sharing this database) cannot
+        both take the last place under a limit."""
         schedule_id = new_id()
         with self._conn() as c:
+            if admit is not None:
+                admit(c.execute("SELECT COUNT(*) FROM schedules WHERE deleted IS NULL").fetchone()[0])
             c.execute("INSERT INTO schedules (id, spec, start, created, owner) VALUES (?, ?, ?, ?, ?)",
                       (schedule_id, json.dumps(spec), start, time.time(), owner))
         return schedule_id

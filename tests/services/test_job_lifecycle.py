@@ -5,6 +5,7 @@ during a training, which stops it cleanly and resumes it at the next start."""
 
 from __future__ import annotations
 
+import base64
 import json
 import shutil
 import signal
@@ -66,6 +67,40 @@ def test_a_training_cancelled_at_once_never_registers_and_frees_its_name(api, se
         assert not (server.home / "models" / "hasty").exists()
 
 
+def test_a_resumed_training_cancelled_while_queued_frees_its_name(tmp_path, policy_registry):
+    """In process (the app without its lifespan, so no job starts): a training the last server stop
+    interrupted after a checkpoint is resumed as a queued job; cancelling that job frees the name as
+    cancelling a running training does, and no later start resumes it."""
+    from fastapi.testclient import TestClient
+
+    from services.api.app import create_app, resume_trainings
+    from services.settings import Settings
+
+    home = tmp_path / "home"
+    (home / "datasets" / "d").mkdir(parents=True)
+    (home / "datasets" / "d" / "manifest.json").write_text("{}")  # enough for the name check: the job never runs
+    app = create_app(Settings(home=home, tokens={WRITE: "write"}, policy_registry=policy_registry))
+    store, catalog, jobs = app.state.store, app.state.catalog, app.state.jobs
+    api = TestClient(app, headers={"Authorization": f"Bearer {WRITE}"})  # not entered: no lifespan
+    body = {"dataset": "d", "preset": "tiny", "name": "x"}
+    first = api.post("/v1/trainings", json=body).json()["id"]
+    (home / "models" / "x").mkdir(parents=True)
+    (home / "models" / "x" / "model.pt").write_bytes(b"its checkpoint")
+    store.mark_interrupted()  # the server stopped while it trained
+    resume_trainings(store, catalog, jobs)  # what the next start does
+    resumed = store.job(first)["progress"]["resumed_by"]
+    assert store.job(resumed)["state"] == "queued"
+    cancelled = api.delete(f"/v1/trainings/{resumed}").json()
+    assert cancelled["state"] == "cancelled" and cancelled["error"] == "cancelled before it started"
+    assert not (home / "models" / "x").exists()
+    assert api.get("/v1/models/x").status_code == 404
+    r = api.post("/v1/trainings", json=body)
+    assert r.status_code == 202, r.text  # the name is free again
+    store.mark_interrupted()
+    resume_trainings(store, catalog, jobs)  # a later start resumes neither
+    assert store.jobs("training", state="queued") == []
+
+
 def test_a_failed_training_records_its_root_cause_relative_to_home_and_frees_its_name(api, server, data):
     bad = server.home / "datasets" / "d2"
     shutil.copytree(server.home / "datasets" / data, bad)
@@ -121,6 +156,17 @@ def test_a_broken_manifest_or_card_does_not_take_a_listing_down(api, server, dat
             assert r.status_code == 409 and f"models/{name}/card.json" in r.json()["detail"], r.text
             r = api.post("/v1/evaluations", json={"model": name})
             assert r.status_code == 409 and f"models/{name}/card.json" in r.text, r.text
+        card = {"variant": "msat", "pe": "standard", "data": {"return": {"max": 1.0}}, "registered": 1}
+        frame = base64.b64encode(bytes(27_648)).decode()
+        (home / "models" / "hollow" / "card.json").write_text(json.dumps(card))
+        for damage in ("not a checkpoint", "missing"):  # a good card over a model.pt that is not one, then over none
+            (home / "models" / "hollow" / "model.pt").write_bytes(b"not a checkpoint")
+            if damage == "missing":
+                (home / "models" / "hollow" / "model.pt").unlink()
+            for route, request in (("/v1/sessions", {"model": "hollow"}), ("/v1/analyses", {"model": "hollow"}),
+                                   ("/v1/act", {"model": "hollow", "frames": [frame], "actions": []})):
+                r = api.post(route, json=request)
+                assert r.status_code == 409 and "model 'hollow' cannot be loaded: models/hollow/model.pt" in r.text, (route, r.text)
         for text in (api.get("/v1/datasets").text, api.get("/v1/models").text, api.get("/v1/datasets/nulls").text,
                      api.get("/v1/datasets/gappy").text):
             assert str(home) not in text  # no server path in a response

@@ -36,6 +36,37 @@ def test_a_slot_fires_once_across_schedulers_and_restarts(tmp_path):
     assert len(fired) == 1
 
 
+def test_concurrent_adds_never_pass_the_schedule_limit_across_schedulers(tmp_path):
+    """Eight requests at once, through two schedulers sharing the database (two servers), with
+    room for two more schedules: the count and the insert are one transaction, so two are stored
+    and six refused naming the limit."""
+    import types
+
+    from services.errors import Invalid
+    from services.limits import check_schedules
+
+    db = tmp_path / "state.db"
+    schedulers = [Scheduler(Store(db), lambda schedule, slot: (None, None, None)) for _ in range(2)]
+    limit = types.SimpleNamespace(max_schedules=3)
+    schedulers[0].add({"model": "random", "interval_s": 3600, "episodes": 1})
+    start, refused = threading.Barrier(8), []
+
+    def add(scheduler):
+        start.wait()
+        try:
+            scheduler.add({"model": "random", "interval_s": 3600, "episodes": 1}, admit=lambda n: check_schedules(limit, n))
+        except Invalid as exc:
+            refused.append(str(exc))
+
+    threads = [threading.Thread(target=add, args=(schedulers[i % 2],)) for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(Store(db).schedules()) == 3
+    assert len(refused) == 6 and all("3 schedules exist, the limit is 3 (settings: max_schedules)" in r for r in refused), refused
+
+
 def test_slots_and_cron_parsing():
     spec = {"interval_s": 10}
     assert slot_of(spec, 100.0, 100.0) == 100.0 and slot_of(spec, 100.0, 109.9) == 100.0 and slot_of(spec, 100.0, 110.2) == 110.0

@@ -33,11 +33,11 @@ def create_schedule(req: ScheduleRequest, settings: SettingsDep, catalog: Catalo
         raise Invalid(f"interval_s {req.interval_s:g} s is less than the minimum of {settings.min_schedule_interval_s:g} s "
                       "(settings: min_schedule_interval_s)", field="interval_s")
     check_episodes(settings, req.episodes)
-    check_schedules(settings, len(store.schedules()))
+    check_schedules(settings, len(store.schedules()))  # early, before the model is loaded; again as it is stored
     if req.model is not None:
         with named_in("model"):  # its firings' evaluations, checked now (a model that takes no target_rtg, say)
             catalog.source(req.model, target_rtg=req.target_rtg)
-    return schedule_view(store, scheduler, scheduler.add(req.model_dump(), owner))
+    return schedule_view(store, scheduler, scheduler.add(req.model_dump(), owner, admit=lambda n: check_schedules(settings, n)))
 
 
 @router.get("/v1/schedules", dependencies=Read, responses=errors(401))
