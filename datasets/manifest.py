@@ -131,7 +131,9 @@ class Manifest:
             raise ManifestError(
                 path, f"unknown format version {version!r}; this corridor reads versions {list(SUPPORTED_VERSIONS)}"
             )
-        listed = obj.get("shards", [])
+        if "shards" not in obj:  # every manifest lists its shards, none as []: one without the list is damaged, not empty
+            raise ManifestError(path, "malformed manifest: missing field 'shards'")
+        listed = obj["shards"]
         if not isinstance(listed, list):
             raise ManifestError(path, f"malformed manifest: 'shards' must be a list of shard entries, got {type(listed).__name__}")
         shards = [ShardEntry.from_json(s, path) for s in listed]

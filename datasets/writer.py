@@ -38,6 +38,7 @@ from datasets.schema import (
 
 EPISODES_PER_SLOT = 1_000_000  # episode id = slot * EPISODES_PER_SLOT + index in the shard
 TMP_SUFFIX = ".tmp"
+RUN_CHECKPOINT = "model.pt"  # what marks a training run's directory (training.train.CHECKPOINT: datasets imports no training)
 # what recovery renames an unlisted shard to when it will not adopt it (<name><suffix>), and why
 SET_ASIDE_SUFFIXES = {
     ".unreadable": "it fails the reader's shard check",
@@ -352,9 +353,15 @@ class DatasetWriter:
 
     @staticmethod
     def check_new(directory: Path) -> None:
-        """DatasetExists if ``directory`` holds a dataset already (a new one is written only into a new directory)."""
-        if (Path(directory) / MANIFEST_NAME).exists():
-            raise DatasetExists(Path(directory) / MANIFEST_NAME, "a dataset already exists here; choose a new directory")
+        """DatasetExists if ``directory`` cannot take a new dataset: it is a file, or holds a dataset or a
+        training run already (a new one is written only into a directory of its own, never among another's files)."""
+        directory = Path(directory)
+        if directory.exists() and not directory.is_dir():
+            raise DatasetExists(directory, "a file, not a directory; choose a new directory")
+        if (directory / MANIFEST_NAME).exists():
+            raise DatasetExists(directory / MANIFEST_NAME, "a dataset already exists here; choose a new directory")
+        if (directory / RUN_CHECKPOINT).exists():
+            raise DatasetExists(directory, f"a training run (it holds {RUN_CHECKPOINT}), not a dataset; choose a new directory")
 
     @classmethod
     def create(

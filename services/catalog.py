@@ -173,21 +173,18 @@ class Catalog:
 
     def import_run(self, run: Path, name: str):
         """Copy a run trained elsewhere (``corridor train``) in as model ``name``; returns its config.
-        ValueError for a bad or taken name or a directory that is not such a run."""
+        ValueError for a bad or taken name or a directory that is not such a run (given as itself or
+        as its model.pt)."""
         import shutil
 
-        from training.train import load_model
+        from services.policy_factory import read_run, run_directory
 
         check_name("model", name)
-        run = Path(run)
+        run = run_directory(run)
         try:
-            _, cfg = load_model(run / "model.pt")
-            data = json.loads((run / "data.json").read_text())
-            missing = [k for k in ("episodes", "steps", "return") if k not in data]
+            data, cfg = read_run(run)
         except FileNotFoundError as exc:
             raise ValueError(f"{exc.filename}: not found; give a run directory written by `corridor train`") from None
-        if missing:
-            raise ValueError(f"{run / 'data.json'} lacks {', '.join(missing)}: not a run written by `corridor train`")
         if (self.models_dir / name).exists() or name in self.model_names():
             raise ValueError(f"model {name!r} already exists (models: {', '.join(self.model_names())})")
         staging = self.models_dir / f".{name}.importing"  # not a model name: renamed into place when complete

@@ -87,15 +87,34 @@ def dt_source(run_dir: Path, data: dict, *, name: str, variant: str, pe: str, se
     return PolicySource(DT, str(run_dir), seed, greedy, target), facts
 
 
+def run_directory(path: Path) -> Path:
+    """A training run's directory, given as itself or as its model.pt (as a user may pass it)."""
+    path = Path(path)
+    return path.parent if path.name == "model.pt" and path.is_file() else path
+
+
+RUN_DATA_KEYS = ("episodes", "steps", "return")  # what data.json says of the training data that a model's card keeps
+
+
 def read_run(run_dir: Path) -> tuple[dict, object]:
     """A training run's data.json and config; ValueError naming the file if it is not one."""
     from training.train import load_model_cached
 
     _, cfg = load_model_cached(Path(run_dir) / "model.pt")
+    path = Path(run_dir) / "data.json"
     try:
-        data = json.loads((Path(run_dir) / "data.json").read_text())
+        data = json.loads(path.read_text())
     except FileNotFoundError:
         raise ValueError(f"{run_dir}: no data.json beside model.pt: not a run directory written by `corridor train`") from None
+    except ValueError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc}); not a data.json written by `corridor train`") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: unreadable ({exc.strerror or exc})") from None
+    missing = [k for k in RUN_DATA_KEYS if not isinstance(data, dict) or k not in data]
+    if not missing and not (isinstance(data["return"], dict) and "max" in data["return"]):
+        missing = ["return.max"]  # the "auto" target
+    if missing:
+        raise ValueError(f"{path} lacks {', '.join(missing)}: not a data.json written by `corridor train`")
     return data, cfg
 
 
@@ -104,13 +123,19 @@ def resolve(model: str, *, seed: int, greedy: bool, target_rtg: float | str | No
     if model == RANDOM:
         refuse_unconditioned_target(model, RANDOM, target_rtg)
         return random_source(seed, greedy)
-    run_dir = Path(model)
-    if run_dir.name == "model.pt" and run_dir.is_file():  # the checkpoint itself, as a user may pass it
-        run_dir = run_dir.parent
+    run_dir = run_directory(Path(model))
     if (run_dir / "model.pt").is_file():
         data, cfg = read_run(run_dir)
         return dt_source(run_dir, data, name=run_dir.name, variant=cfg.model.variant, pe=cfg.model.pe, seed=seed,
                          greedy=greedy, target_rtg=target_rtg)
-    source = appo_source(model, registry, seed, greedy)  # KeyError naming the policies, before a target is judged
+    not_a_run = f"{model}: " + ("not a training run directory (no model.pt)" if run_dir.exists() else "no such directory")
+    if "/" in model:  # a path, never a policy name: what is wrong with it as a run
+        raise ValueError(not_a_run)
+    try:
+        source = appo_source(model, registry, seed, greedy)  # KeyError naming the policies, before a target is judged
+    except KeyError:
+        if run_dir.exists():  # no such policy, but a directory of that name here: meant as a run
+            raise ValueError(not_a_run) from None
+        raise
     refuse_unconditioned_target(model, APPO, target_rtg)
     return source

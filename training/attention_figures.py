@@ -93,6 +93,18 @@ def _rounded(x, digits: int = 4):
     return np.round(np.asarray(x, dtype=np.float64), digits).tolist()
 
 
+def check_output_directory(out: Path) -> Path:
+    """``out`` if an analysis or a comparison may be written there: a new or an empty directory (the
+    figures never overwrite files written before). FileExistsError naming --out otherwise; the CLI
+    asks it before any model is loaded or summary read."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out}: a file, not a directory; choose a new --out")
+    if out.is_dir() and any(out.iterdir()):
+        raise FileExistsError(f"--out {out}: not empty; choose a new --out")
+    return out
+
+
 def analyse(config: AttentionConfig, play: Callable[..., object]) -> dict:
     """Play ``episodes`` seeded episodes, analyse each, write the files; returns the summary.
 
@@ -104,9 +116,7 @@ def analyse(config: AttentionConfig, play: Callable[..., object]) -> dict:
     from training.dt_player import DecisionTransformerPolicy
     from training.train import load_model
 
-    out = Path(config.out)
-    if out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"{out} is not empty; choose a new --out")
+    out = check_output_directory(config.out)
     model, cfg = load_model(Path(config.run_dir) / "model.pt")
     if config.heatmap_steps > cfg.model.context_len:
         raise ValueError(f"heatmap-steps {config.heatmap_steps} is longer than the model's context of {cfg.model.context_len} steps")
@@ -260,6 +270,7 @@ def heatmaps_figure(maps: np.ndarray, labels: list[str], types: list[str], path:
 
 def compare(analyses: list[Path], out: Path) -> dict:
     """One figure per measure with the models of several analyses side by side (action tokens summed)."""
+    out = check_output_directory(out)
     plt = _plt()
     summaries = []
     for d in analyses:
@@ -274,7 +285,6 @@ def compare(analyses: list[Path], out: Path) -> dict:
         if missing:
             raise ValueError(f"{path}: lacks {', '.join(missing)}: not a summary written by `corridor attention`")
         summaries.append(summary)
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     groups = ["rtg", "state", "actions"]
 

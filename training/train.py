@@ -24,6 +24,7 @@ import logging
 import math
 import pickle
 import signal
+import struct
 import threading
 import time
 import weakref
@@ -34,6 +35,7 @@ import numpy as np
 import torch
 
 from datasets import ContextWindowSampler, TrajectoryDataset
+from datasets.manifest import MANIFEST_NAME
 from datasets.schema import ACTION_NVEC
 from training.action_structure import resolve_groups
 from training.config import AUTO_GROUPS, ModelConfig, TrainConfig
@@ -294,24 +296,32 @@ def train(
 
 
 def check_run_directory(out: Path, resume: bool, config: TrainConfig | None = None) -> Path:
-    """The checkpoint path of a run in ``out``, once it is known that the run can start there: with
-    ``resume`` the checkpoint must be there (and, given ``config`` whose groups are not read from the
-    data, have been trained with it), without it must not. Cheap, so the CLI asks it before it reads
-    (and checksums) any data."""
-    ckpt_path = Path(out) / CHECKPOINT
+    """The checkpoint path of a run in ``out``, once it is known that the run can start there: ``out``
+    is a directory of its own (not a file, not a dataset, whose shards a run would sit among); with
+    ``resume`` the checkpoint must be there (and, given ``config``, be a checkpoint, trained with it
+    unless its groups are read from the data), without it must not. Cheap, so the CLI asks it before
+    it reads (and checksums) any data."""
+    out = Path(out)
+    ckpt_path = out / CHECKPOINT
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out}: a file, not a directory; give a directory for the run")
+    if (out / MANIFEST_NAME).exists():
+        raise FileExistsError(f"--out {out}: a dataset (it holds {MANIFEST_NAME}), not a run directory; give a directory of its own")
     if resume and not ckpt_path.is_file():
         raise FileNotFoundError(f"--resume given but {ckpt_path} does not exist")
     if not resume and ckpt_path.exists():
         raise FileExistsError(f"{ckpt_path} already exists; pass --resume to continue it or choose another --out")
-    if resume and config is not None and config.model.groups != AUTO_GROUPS:
-        _saved_checkpoint(ckpt_path, config, torch.device("cpu"))
+    if resume and config is not None:
+        if config.model.groups == AUTO_GROUPS:  # the config is known only with the data; whether it is a checkpoint, now
+            _read_checkpoint(ckpt_path, torch.device("cpu"))
+        else:
+            _saved_checkpoint(ckpt_path, config, torch.device("cpu"))
     return ckpt_path
 
 
 def _saved_checkpoint(ckpt_path: Path, config: TrainConfig, device) -> dict:
     """The checkpoint to resume, refused (naming what differs) if it was trained with another config."""
-    saved = torch.load(ckpt_path, map_location=device, weights_only=True)
-    saved_config = config_from_json(json.loads(saved["config"]))
+    saved, saved_config = _read_checkpoint(ckpt_path, device)
     if saved_config != config:
         saved_json, asked_json = config_to_json(saved_config), config_to_json(config)
         diff = {k: (v, asked_json.get(k)) for k, v in saved_json.items() if asked_json.get(k) != v}
@@ -363,25 +373,47 @@ def read_curve(path: Path) -> list[dict]:
         return [{k: (int(v) if k == "step" else float(v)) for k, v in row.items()} for row in csv.DictReader(fh)]
 
 
+# what torch.load and reading a checkpoint's entries raise for a file that is not one
+_CHECKPOINT_READ_ERRORS = (pickle.UnpicklingError, EOFError, KeyError, RuntimeError, IndexError, TypeError, ValueError, struct.error)
+
+
 def load_model(path: Path, device: str = "cpu") -> tuple[DecisionTransformer, TrainConfig]:
     """A training run's checkpoint -> (model in eval mode, its config). ValueError naming the file for one
     that is not such a checkpoint (another file, a damaged or empty one, another torch file)."""
+    saved, config = _read_checkpoint(path, device)
     try:
-        saved = torch.load(Path(path), map_location=device, weights_only=True)
-        config = config_from_json(json.loads(saved["config"]))
         model = DecisionTransformer(config.model)
         model.load_state_dict(saved["model"])
-    except (pickle.UnpicklingError, EOFError, KeyError, RuntimeError, IndexError, TypeError, ValueError) as exc:
-        raise ValueError(f"{path}: not a checkpoint written by `corridor train` ({_why_not_a_checkpoint(exc)})") from None
+    except _CHECKPOINT_READ_ERRORS as exc:
+        raise _not_a_checkpoint(path, exc) from None
     model.eval()
     return model, config
 
 
-def _why_not_a_checkpoint(exc: BaseException) -> str:
-    if isinstance(exc, pickle.UnpicklingError):  # torch's own message is about weights_only, not the file
-        return "not a torch file of tensors"
+def _read_checkpoint(path: Path, device) -> tuple[dict, TrainConfig]:
+    """(the checkpoint's entries, its config); ValueError naming the file, as ``load_model`` says it."""
+    try:
+        saved = torch.load(Path(path), map_location=device, weights_only=True)
+    except _CHECKPOINT_READ_ERRORS as exc:
+        raise _not_a_checkpoint(path, exc, loaded=False) from None
+    try:
+        return saved, config_from_json(json.loads(saved["config"]))
+    except _CHECKPOINT_READ_ERRORS as exc:
+        raise _not_a_checkpoint(path, exc) from None
+
+
+def _not_a_checkpoint(path: Path, exc: BaseException, loaded: bool = True) -> ValueError:
+    """The one error for a file that is not a checkpoint; ``loaded=False``: torch.load itself failed."""
+    return ValueError(f"{path}: not a checkpoint written by `corridor train` ({_why_not_a_checkpoint(exc, loaded)})")
+
+
+def _why_not_a_checkpoint(exc: BaseException, loaded: bool) -> str:
     if isinstance(exc, EOFError):
         return "empty, or cut short"
+    # torch's own message is about weights_only, not the file; and another file fails anywhere inside
+    # torch's unpickler (a text file: a KeyError of a memo index such as 174812789, a struct.error)
+    if isinstance(exc, pickle.UnpicklingError) or not loaded and not isinstance(exc, RuntimeError):
+        return "not a torch file of tensors"
     if isinstance(exc, KeyError):
         return f"it has no {exc} entry"
     return str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__

@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import dataclasses
 
+MAX_TEMPERATURE = 100.0
+"""the largest sampling temperature a request may ask, from the CLI as from REST (``RolloutRequest.temperature``)"""
+
 INFERENCE_MODES = ("exact", "fast")
 """how the expert is computed: ``exact`` (fp32, the numerics every recorded dataset and recipe was
 made with) or ``fast`` (bf16 where the CPU runs it natively; see ``workers.appo_policy``)"""
@@ -39,7 +42,7 @@ class ActionMixing:
                 raise ValueError(f"episode epsilons must be in [0, 1], got {e}")
         if self.episode_epsilons and self.epsilon:
             raise ValueError("give epsilon or episode epsilons, not both")
-        if self.temperature <= 0:
-            raise ValueError(f"temperature must be > 0, got {self.temperature}")
+        if not 0 < self.temperature <= MAX_TEMPERATURE:  # NaN too: it fails every comparison
+            raise ValueError(f"temperature must be in (0, {MAX_TEMPERATURE:g}], got {self.temperature}")
         if not 0.0 <= self.epsilon <= 1.0:
             raise ValueError(f"epsilon must be in [0, 1], got {self.epsilon}")

@@ -98,8 +98,12 @@ class PolicyRegistry:
         return (self._dir(name) / "policy.pt").read_bytes()
 
 
+SF_CHECKPOINT_KEYS = ("model", "env_steps", "train_step")  # what an export reads of a Sample Factory checkpoint
+
+
 def load_sample_factory_checkpoint(checkpoint: Path) -> tuple[dict, dict]:
-    """(checkpoint dict, the experiment's config.json) for a Sample Factory .pth file."""
+    """(checkpoint dict, the experiment's config.json) for a Sample Factory .pth file; FileNotFoundError
+    or ValueError naming the file that is missing or is not what Sample Factory writes."""
     import torch
 
     from workers.appo_policy import check_sample_factory_config
@@ -107,13 +111,31 @@ def load_sample_factory_checkpoint(checkpoint: Path) -> tuple[dict, dict]:
     checkpoint = Path(checkpoint)
     if not checkpoint.is_file():
         raise FileNotFoundError(f"no checkpoint at {checkpoint}")
-    config_path = checkpoint.parent.parent / "config.json"
+    config_path = checkpoint.absolute().parent.parent / "config.json"
     if not config_path.is_file():
-        raise FileNotFoundError(f"{config_path}: the experiment's config.json (expected two levels above the checkpoint)")
-    sf_config = json.loads(config_path.read_text())
-    check_sample_factory_config(sf_config)
+        raise FileNotFoundError(f"{config_path}: missing; Sample Factory keeps the experiment's config.json two levels "
+                                "above its checkpoints (<experiment>/checkpoint_p0/*.pth)")
+    try:
+        sf_config = json.loads(config_path.read_text())
+    except ValueError as exc:
+        raise ValueError(f"{config_path}: not valid JSON ({exc}); not a config.json written by Sample Factory") from None
+    if not isinstance(sf_config, dict):
+        raise ValueError(f"{config_path}: a JSON {type(sf_config).__name__}, not the object Sample Factory writes")
+    try:
+        check_sample_factory_config(sf_config)
+    except ValueError as exc:
+        raise ValueError(f"{config_path}: {exc}") from None
     # Our own Sample Factory checkpoints hold numpy scalars, which weights-only loading rejects.
-    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    try:
+        ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    except EOFError:
+        raise ValueError(f"{checkpoint}: empty, or cut short; not a Sample Factory checkpoint") from None
+    except Exception as exc:  # another file fails anywhere inside the unpickler, with any error
+        why = (str(exc).strip().splitlines() or [""])[0][:160]
+        raise ValueError(f"{checkpoint}: not a torch file Sample Factory wrote ({type(exc).__name__}: {why})") from None
+    missing = [k for k in SF_CHECKPOINT_KEYS if not isinstance(ckpt, dict) or k not in ckpt]
+    if missing:
+        raise ValueError(f"{checkpoint}: not a Sample Factory checkpoint (it has no {', '.join(missing)})")
     return ckpt, sf_config
 
 

@@ -22,7 +22,7 @@ from services.schedules import parse_cron
 from services.sessions import FRAME_BYTES
 from training import config as training_config
 from training.config import BF16_MODES, MAX_BATCH_STEPS, PE_MODES, PRESETS, WARMUP_UNITS, TrainConfig
-from workers.policy_knobs import INFERENCE_MODES
+from workers.policy_knobs import INFERENCE_MODES, MAX_TEMPERATURE
 
 
 def _not_bool_or_str(value):
@@ -151,7 +151,7 @@ class RolloutRequest(Strict):
     envs_per_worker: Integer(ge=1, le=64) = 4
     seed: Seed = 0
     greedy: bool = False
-    temperature: Real(gt=0, le=100) = 1.0
+    temperature: Real(gt=0, le=MAX_TEMPERATURE) = 1.0
     epsilon: Probability = 0.0
     episode_epsilons: list[Probability] = Field(
         default_factory=list, max_length=16, description="each episode draws its epsilon from these (exclusive with epsilon)")

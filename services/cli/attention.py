@@ -66,9 +66,13 @@ def attention(
     if model is None or out is None:
         fail("give --model and --out (or the subcommand `compare`; see --help)", 2)
     # lazy
-    from training.attention_figures import AttentionConfig, analyse
+    from training.attention_figures import AttentionConfig, analyse, check_output_directory
     from workers.evaluation import evaluate
 
+    try:
+        check_output_directory(out)  # before the model is loaded
+    except FileExistsError as exc:
+        fail(str(exc), 2)
     run_dir, name, target = _decision_transformer(model, home, registry, target_rtg)
     try:
         summary = analyse(AttentionConfig(run_dir, name, out, target, episodes=episodes, seed=seed, heatmap_steps=heatmap_steps),
@@ -93,6 +97,6 @@ def attention_compare(
 
     try:
         result = compare(analyses, out)
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, FileExistsError, ValueError) as exc:
         fail(str(exc), 2)
     typer.echo(f"compared {', '.join(result['models'])} -> {out}")

@@ -23,7 +23,7 @@ def eval_cmd(
     episodes: Episodes = 100,
     target_rtg: TargetRtg = "auto",
     seed: EvalSeed = 0,
-    workers: Annotated[int, typer.Option(help="processes playing episodes in parallel (up to the core count)")] = 1,
+    workers: Annotated[int, typer.Option(min=1, help="processes playing episodes in parallel (up to the core count)")] = 1,
     envs: EvalEnvs = 8,
     greedy: Greedy = False,
     out: Annotated[Optional[Path], typer.Option(help="write the JSON result here too")] = None,
@@ -43,6 +43,8 @@ def eval_cmd(
                else "its directory is not writable" if not os.access(out.parent, os.W_OK) else None)
         if why:
             fail(f"--out {out}: {why}; give a file in an existing directory this user may write", 2)
+    if record and record_to.exists() and not record_to.is_dir():
+        fail(f"--record-to {record_to}: a file, not a directory; give a directory for the videos", 2)
     try:
         source, extra = resolve(model, seed=seed, greedy=greedy, target_rtg=target_rtg, registry=registry)
         from workers.evaluation import evaluate_parallel  # lazy: torch and ViZDoom, once the model is known

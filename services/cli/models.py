@@ -25,6 +25,11 @@ def models_import(
 
     try:
         catalog = Catalog(home if home is not None else load_settings().home)
+        # the home is this command's to check: the server's catalogs live in homes the server made
+        in_the_way = next((p for p in (catalog.home, catalog.models_dir) if p.exists() and not p.is_dir()), None)
+        if in_the_way is not None:
+            where = "--home" if home is not None else "CORRIDOR_HOME"
+            fail(f"{where} {catalog.home}: cannot hold models, {in_the_way} is a file, not a directory", 2)
         cfg = catalog.import_run(run, name)
     except ValueError as exc:
         fail(str(exc), 2)

@@ -9,6 +9,7 @@ constants costs numpy and h5py (~0.1 s), not torch.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
@@ -59,7 +60,17 @@ TargetRtg = Annotated[str, typer.Option(callback=_target_rtg, help="initial retu
 
 # training
 Preset = Annotated[PresetName, typer.Option(help="hyperparameter preset (README: Decision Transformers)")]
-CheckpointEvery = Annotated[float, typer.Option(min=0, help="seconds of wall time between training checkpoints (0: epoch ends only)")]
+
+
+def _finite(value: float) -> float:
+    """NaN passes Click's bounds (every comparison with it is false), infinity a lower one: refused here."""
+    if not math.isfinite(value):
+        raise typer.BadParameter(f"must be a finite number, got {value}")
+    return value
+
+
+CheckpointEvery = Annotated[float, typer.Option(min=0, callback=_finite,
+                                                help="seconds of wall time between training checkpoints (0: epoch ends only)")]
 
 
 def fail(message: str, code: int = 1) -> None:

@@ -36,7 +36,7 @@ def rollout(
 ) -> None:
     """Play whole episodes with a policy on Ray actors and write them into a sharded dataset."""
     # lazy
-    from datasets import DatasetError, DatasetExists
+    from datasets import DatasetError, DatasetExists, DatasetWriter
     from training.progress import progress_bar
     from workers.policy_registry import PolicyRegistry
     from workers.rollout_config import RolloutConfig
@@ -47,11 +47,14 @@ def rollout(
             codec=codec, shard_steps=shard_steps, address=address, inference=inference, greedy=greedy, temperature=temperature,
             epsilon=epsilon, episode_epsilons=floats(episode_epsilons, "--episode-epsilons"),
         )
+        DatasetWriter.check_new(out)  # a file, a dataset or a training run there: before Ray, the policy or a progress bar
         reg = PolicyRegistry(registry)
         if policy != "random":
             reg.load_net(policy)  # unknown, malformed or altered policies fail here, before any work starts
     except (ValueError, KeyError, OSError) as exc:
         fail(message(exc), 2)
+    except DatasetExists as exc:
+        fail(f"--out {exc}", 2)
     from workers.rollout import roll_out  # lazy: Ray and ViZDoom, once the request is known to be good
 
     bar = progress_bar(steps)
@@ -66,8 +69,10 @@ def rollout(
     previous = signal.signal(signal.SIGINT, lambda *_: stop.set())  # first Ctrl-C: stop cleanly
     try:
         result = roll_out(config, on_progress, stop, registry=reg)
-    except (ConnectionError, DatasetExists) as exc:  # --address: no cluster answers there; --out: a dataset already (before Ray)
+    except ConnectionError as exc:  # --address: no cluster answers there
         fail(str(exc), 2)
+    except DatasetExists as exc:  # --out: one made there since it was checked
+        fail(f"--out {exc}", 2)
     except DatasetError as exc:
         fail(str(exc))
     finally:

@@ -60,3 +60,15 @@ def test_actions_refuses_an_empty_dataset_and_names_the_quantile_flag(tmp_path):
     directory = write_synthetic(tmp_path / "d", [[5, 7]])
     proc = run_cli("dataset", "actions", directory, "--quantile", "1.5", check=False)
     assert proc.returncode == 2 and "--quantile: quantile must be in [0, 1), got 1.5" in proc.stderr, proc.stderr
+
+
+def test_verify_names_a_manifest_without_its_shard_list_as_damaged(tmp_path):
+    """Every manifest lists its shards ([] when none): one without the list is damaged (verify said
+    "OK: 0 shards", rc 0), a ManifestError naming the file and the field, which verify exits 1 with."""
+    directory = write_synthetic(tmp_path / "d", [[5]])
+    path = directory / "manifest.json"
+    obj = json.loads(path.read_text())
+    del obj["shards"]
+    path.write_text(json.dumps(obj))
+    report = verify_dataset(directory)
+    assert not report.ok and [(str(f), why) for f, why in report.problems] == [(str(path), "malformed manifest: missing field 'shards'")]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import re
 import shutil
 import tracemalloc
 from pathlib import Path
@@ -14,8 +15,8 @@ import numpy as np
 import pytest
 
 from conftest import run_cli, synthetic_episode, write_synthetic
-from datasets import (FORMAT_VERSION, DatasetError, DatasetWriter, Manifest, ManifestError, ShardError, TrajectoryDataset,
-                      verify_dataset)
+from datasets import (FORMAT_VERSION, DatasetError, DatasetExists, DatasetWriter, Manifest, ManifestError, ShardError,
+                      TrajectoryDataset, verify_dataset)
 from datasets.writer import ShardWriter, sha256_of, shard_file_name
 from workers.episodes import RandomBatchedPolicy, record_episodes
 
@@ -214,8 +215,15 @@ def test_writer_refuses_unfinished_episode_and_existing_dataset(tmp_path):
     with pytest.raises(DatasetError, match="a dataset already exists"):
         DatasetWriter.create(tmp_path / "d", env={}, policy={}, seeds={})
     (tmp_path / "a-file").write_text("")
-    with pytest.raises(DatasetError, match=f"{tmp_path / 'a-file'}: cannot create the dataset directory \\(File exists\\)"):
-        DatasetWriter.create(tmp_path / "a-file", env={}, policy={}, seeds={})
+    run = tmp_path / "run"  # a training run's directory: a dataset written there would sit beside its checkpoint
+    run.mkdir()
+    (run / "model.pt").write_bytes(b"a checkpoint")
+    # a bad --out (DatasetExists: the CLI's rc 2), not a dataset that cannot be read (rc 1); before any work
+    for out, expected in ((tmp_path / "a-file", f"{tmp_path / 'a-file'}: a file, not a directory"),
+                          (run, f"{run}: a training run (it holds model.pt), not a dataset")):
+        with pytest.raises(DatasetExists, match=re.escape(expected)):
+            DatasetWriter.create(out, env={}, policy={}, seeds={})
+    assert [p.name for p in run.iterdir()] == ["model.pt"] and (tmp_path / "a-file").read_text() == ""
     from datasets import EpisodeBuffer, ShardWriter
 
     ep = EpisodeBuffer(seed=0, policy_id="p")

@@ -133,6 +133,36 @@ def test_a_training_into_a_finished_run_is_refused_before_its_data_is_read(tmp_p
                              check=False), "--checkpoint-every")
 
 
+BAD_OUTPUTS_AND_COUNTS = {  # {file}: a file; {run}: a training run's directory; each refused before any work
+    "eval --workers 0": (("eval", "--model", "random", "--episodes", "1", "--workers", "0"), "'--workers': 0 is not in the range x>=1"),
+    "train --checkpoint-every nan": (("train", "--data", "{tmp}/nowhere", "--out", "{tmp}/x", "--preset", "tiny", "--checkpoint-every",
+                                      "nan"), "'--checkpoint-every': must be a finite number, got nan"),
+    "eval --record-to FILE": (("eval", "--model", "random", "--episodes", "1", "--record", "1", "--record-to", "{file}"),
+                              "--record-to {file}: a file, not a directory"),
+    "attention --out FILE": (("attention", "--model", "{run}", "--out", "{file}"), "--out {file}: a file, not a directory"),
+    "attention compare --out FILE": (("attention", "compare", "{run}", "--out", "{file}"), "--out {file}: a file, not a directory"),
+    "models import --home FILE": (("models", "import", "{run}", "--name", "m", "--home", "{file}"),
+                                  "--home {file}: cannot hold models, {file} is a file"),
+    "rollout --out RUN": (("rollout", "--steps", "10", "--workers", "0", "--out", "{run}"),
+                          "--out {run}: a training run (it holds model.pt), not a dataset"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_OUTPUTS_AND_COUNTS))
+def test_a_bad_output_or_count_is_one_line_before_any_work_and_writes_nothing(tmp_path, case):
+    """They were tracebacks after the work (--record-to, attention --out, --home), a run's directory
+    taken for a new dataset, or a NaN or a count below 1 taken as given."""
+    (tmp_path / "a-file").write_text("kept")
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "model.pt").write_bytes(b"a run's checkpoint")
+    places = {"tmp": tmp_path, "file": tmp_path / "a-file", "run": tmp_path / "run"}
+    args, expected = BAD_OUTPUTS_AND_COUNTS[case]
+    proc = run_cli(*(a.format(**places) for a in args), check=False)
+    one_line_refusal(proc, expected.format(**places))
+    assert proc.stdout == "" and (tmp_path / "a-file").read_text() == "kept"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file", "run"] and [p.name for p in (tmp_path / "run").iterdir()] == ["model.pt"]
+
+
 def test_eval_refuses_a_target_for_an_unconditioned_model_and_an_output_it_cannot_write(tmp_path, policy_registry):
     one_line_refusal(run_cli("eval", "--model", "random", "--episodes", 1, "--target-rtg", "5", check=False),
                      "target_rtg applies to Decision Transformers only", "'random' is the uniform-random policy")

@@ -118,3 +118,10 @@ def test_compare_names_a_summary_that_is_damaged(tmp_path):
         with pytest.raises(ValueError, match=re.escape(f"{tmp_path / name / SUMMARY}: {why}")):
             compare([tmp_path / name], tmp_path / "out")
     assert not (tmp_path / "out").exists()
+    (tmp_path / "a-file").write_text("kept")
+    (tmp_path / "written").mkdir()
+    (tmp_path / "written" / "compare.json").write_text("kept")  # an earlier comparison: never overwritten
+    for out, why in ((tmp_path / "a-file", "a file, not a directory"), (tmp_path / "written", "not empty")):
+        with pytest.raises(FileExistsError, match=re.escape(f"--out {out}: {why}; choose a new --out")):
+            compare([tmp_path / "cut"], out)  # before any summary is read
+    assert (tmp_path / "a-file").read_text() == "kept" and (tmp_path / "written" / "compare.json").read_text() == "kept"

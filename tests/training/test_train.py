@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import run_cli
+from conftest import run_cli, write_synthetic
 from datasets import ContextWindowSampler, TrajectoryDataset
 from training.config import VARIANTS, preset_config
 from training.train import action_accuracy, load_model, train
@@ -58,23 +58,79 @@ def test_bad_training_names_are_refused(expert_data, tmp_path):
 
 def test_a_file_that_is_not_a_checkpoint_is_refused_naming_it(tmp_path):
     """A model.pt that is another file, an empty one or another torch file: one error naming the file and
-    what it is; through eval and models import, one line, rc 2, no traceback (an empty file was Click's bare
-    "Aborted.")."""
-    cases = {"garbage": "not a torch file of tensors", "empty": "empty, or cut short", "tensors": "it has no 'config' entry"}
+    what it is, also for --resume before any data is read; through eval and models import, one line, rc 2,
+    no traceback (an empty file was Click's bare "Aborted.")."""
+    from training.train import check_run_directory
+
+    cases = {"garbage": "not a torch file of tensors", "empty": "empty, or cut short", "tensors": "it has no 'config' entry",
+             "text": "not a torch file of tensors", "short-text": "not a torch file of tensors"}
     for name in cases:
         (tmp_path / name).mkdir()
     (tmp_path / "garbage" / "model.pt").write_bytes(b"not a checkpoint")
     (tmp_path / "empty" / "model.pt").write_bytes(b"")
     torch.save({"weights": torch.zeros(2)}, tmp_path / "tensors" / "model.pt")
+    (tmp_path / "text" / "model.pt").write_text("junk\n")  # torch's unpickler: KeyError(174812789), a memo index
+    (tmp_path / "short-text" / "model.pt").write_text("junk")  # struct.error
     expected = {name: f"{tmp_path / name / 'model.pt'}: not a checkpoint written by `corridor train` ({why})" for name, why in cases.items()}
     for name in cases:
         with pytest.raises(ValueError) as exc:
             load_model(tmp_path / name / "model.pt")
         assert str(exc.value) == expected[name]
+        for variant in ("baseline", "grouped"):  # grouped: groups auto, its config known only with the data
+            with pytest.raises(ValueError) as exc:
+                check_run_directory(tmp_path / name, True, preset_config("tiny", variant=variant))
+            assert str(exc.value) == expected[name], variant
     for args, name in ((("eval", "--model", tmp_path / "empty", "--episodes", "1"), "empty"),
                        (("models", "import", tmp_path / "garbage", "--name", "m", "--home", tmp_path / "home"), "garbage")):
         proc = run_cli(*args, check=False)
         assert proc.returncode == 2 and expected[name] in proc.stderr and "Traceback" not in proc.stderr, (args, proc.stderr)
+
+
+def test_a_run_goes_only_into_a_directory_of_its_own(tmp_path):
+    """--out a file or a dataset: refused naming --out before any data is read (a run was written among a
+    dataset's shards; a file failed after the data was checked, with "[Errno 17] File exists")."""
+    from training.train import check_run_directory
+
+    dataset = write_synthetic(tmp_path / "d", [[5]])
+    before = sorted(p.name for p in dataset.iterdir())
+    (tmp_path / "a-file").write_text("kept")
+    for out, expected in ((dataset, f"--out {dataset}: a dataset (it holds manifest.json), not a run directory"),
+                          (tmp_path / "a-file", f"--out {tmp_path / 'a-file'}: a file, not a directory")):
+        for resume in (False, True):
+            with pytest.raises(FileExistsError, match=re.escape(expected)):
+                check_run_directory(out, resume, preset_config("tiny"))
+    assert sorted(p.name for p in dataset.iterdir()) == before and (tmp_path / "a-file").read_text() == "kept"
+
+
+def test_a_run_given_by_path_is_read_or_refused_naming_the_file(tmp_path):
+    """eval and models import take a run or its model.pt; a damaged data.json ({bad, or {}: it was "no such
+    model") and a path that is no run are named as such, never as a bad policy name."""
+    from services.catalog import Catalog
+    from services.policy_factory import resolve
+    from training.models import DecisionTransformer
+    from training.train import config_to_json
+
+    config = preset_config("tiny", variant="msat")
+    run = tmp_path / "run"
+    run.mkdir()
+    torch.save({"model": DecisionTransformer(config.model).state_dict(), "config": json.dumps(config_to_json(config))}, run / "model.pt")
+    (run / "data.json").write_text(json.dumps({"dataset": "d", "episodes": 2, "steps": 30, "return": {"max": 1.5}}))
+    assert Catalog(tmp_path / "home").import_run(run / "model.pt", "m").model.variant == "msat"  # its model.pt, as eval takes it
+    assert (tmp_path / "home" / "models" / "m" / "model.pt").is_file()
+    data = run / "data.json"
+    for text, expected in (("{bad", f"{data}: not valid JSON"), ("{}", f"{data} lacks episodes, steps, return"),
+                           ('{"episodes": 2, "steps": 30, "return": 1}', f"{data} lacks return.max")):
+        data.write_text(text)
+        for read in (lambda: resolve(str(run), seed=0, greedy=False, target_rtg="auto", registry=None),
+                     lambda: Catalog(tmp_path / "home").import_run(run, "m2")):
+            with pytest.raises(ValueError, match=re.escape(expected)):
+                read()
+    assert not (tmp_path / "home" / "models" / "m2").exists()
+    dataset = write_synthetic(tmp_path / "d", [[5]])
+    for model, expected in ((str(dataset), f"{dataset}: not a training run directory (no model.pt)"),
+                            (str(tmp_path / "nowhere" / "run"), f"{tmp_path / 'nowhere' / 'run'}: no such directory")):
+        with pytest.raises(ValueError, match=re.escape(expected)):
+            resolve(model, seed=0, greedy=False, target_rtg="auto", registry=None)
 
 
 def test_training_settings_are_checked_before_any_data_is_read(tmp_path):

@@ -168,8 +168,10 @@ def test_batched_policy_actions_and_mixing():
     assert len(np.unique(draws[:, 0])) == 3 and len(np.unique(draws[:, 3])) == 2
     with pytest.raises(ValueError, match="epsilon must be in"):
         ActionMixing(epsilon=1.5)
-    with pytest.raises(ValueError, match="temperature must be > 0"):
-        ActionMixing(temperature=0)
+    for temperature in (0, -1.0, float("nan"), float("inf"), 100.5):  # NaN passed a `<= 0` check
+        with pytest.raises(ValueError, match=r"temperature must be in \(0, 100\], got"):
+            ActionMixing(temperature=temperature)
+    assert ActionMixing(temperature=100).temperature == 100
 
 
 def test_export_writes_weights_card_and_checksum(policy_registry):
@@ -195,6 +197,35 @@ def test_export_writes_weights_card_and_checksum(policy_registry):
         reg.card("nope")
     with pytest.raises(ValueError, match="invalid policy name"):
         reg.card("../tiny-expert")
+
+
+def test_export_names_a_damaged_experiment_file(tmp_path):
+    """A Sample Factory experiment whose config.json or checkpoint is missing, not JSON, junk, empty or
+    another torch file: one ValueError (FileNotFoundError when missing) naming the file, which
+    `corridor appo export` prints as one line, rc 2 (they were JSON errors without the file, an
+    UnpicklingError traceback, Click's bare "Aborted.")."""
+    import json
+    import re
+
+    from workers.appo_policy import SUPPORTED_SF_CONFIG
+    from workers.policy_registry import load_sample_factory_checkpoint
+
+    (tmp_path / "exp" / "checkpoint_p0").mkdir(parents=True)
+    config, ckpt = tmp_path / "exp" / "config.json", tmp_path / "exp" / "checkpoint_p0" / "c.pth"
+    ckpt.write_text("junk")
+    with pytest.raises(FileNotFoundError, match=re.escape(f"{config}: missing")):
+        load_sample_factory_checkpoint(ckpt)
+    config.write_text("{bad")
+    with pytest.raises(ValueError, match=re.escape(f"{config}: not valid JSON")):
+        load_sample_factory_checkpoint(ckpt)
+    config.write_text(json.dumps(SUPPORTED_SF_CONFIG))
+    for write, expected in ((lambda: ckpt.write_text("junk"), "not a torch file Sample Factory wrote (UnpicklingError"),
+                            (lambda: ckpt.write_bytes(b""), "empty, or cut short"),
+                            (lambda: torch.save({"weights": torch.zeros(2)}, ckpt),
+                             "not a Sample Factory checkpoint (it has no model, env_steps, train_step)")):
+        write()
+        with pytest.raises(ValueError, match=re.escape(f"{ckpt}: {expected}")):
+            load_sample_factory_checkpoint(ckpt)
 
 
 def test_a_fast_rollout_records_its_inference_and_an_exact_one_records_none(tmp_path, policy_registry):
