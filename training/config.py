@@ -22,6 +22,7 @@ WARMUP_UNITS = ("steps", "tokens")  # what warmup counts: optimizer steps, or ac
 DEVICES = ("auto", "cpu", "cuda")
 MAX_BATCH_STEPS = 65_536
 """a training batch holds at most this many steps (batch_size x context_len): 1.8 GB of uint8 frames"""
+MAX_SEED = 2**31 - 1  # seeds are in [0, MAX_SEED]: what numpy and torch take on every platform
 
 
 class Tokenizer(NamedTuple):
@@ -190,7 +191,10 @@ class TrainConfig:
     """'steps' (optimizer steps) or 'tokens' (action labels, as the original DT code counted)"""
     epochs: int = 5
     max_timesteps: int = 500_000
-    """train on at most this many dataset steps (the thesis used 500k)"""
+    """an epoch covers at most this many dataset steps: ``min(dataset steps, max_timesteps) // batch_size``
+    optimizer steps, the windows drawn from the whole dataset. The thesis's 500k "timesteps of training
+    data" is the size of its data: a dataset of that size (the original DT's ``num_steps`` cut a far larger
+    replay buffer down to it; a corridor dataset is played to the size it is asked)"""
     sampler_mode: str = "dt-atari"
     in_memory: bool = True
     seed: int = 0
@@ -207,6 +211,8 @@ class TrainConfig:
             raise ValueError(f"unknown bf16 mode {self.bf16!r}; choose one of {', '.join(BF16_MODES)}")
         if self.device not in DEVICES:
             raise ValueError(f"device must be one of {', '.join(DEVICES)}; got {self.device!r}")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise ValueError(f"seed must be in [0, {MAX_SEED}], got {self.seed}")
         for name in ("batch_size", "epochs", "max_timesteps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

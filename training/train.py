@@ -190,6 +190,10 @@ def train(
     device = resolve_device(config.device)
     config = resolve_groups(config, dataset)
     saved = _saved_checkpoint(ckpt_path, config, device) if resume else None  # before the sampler reads the data
+    data_facts = {"manifest_sha256": dataset.manifest.sha256(), "steps": dataset.num_steps}
+    if saved is not None and "dataset" in saved and json.loads(saved["dataset"]) != data_facts:  # older checkpoints: unknown
+        raise ValueError(f"--resume on another dataset than {ckpt_path} was trained on: {json.loads(saved['dataset'])} (saved), "
+                         f"{data_facts} ({dataset.directory})")
     precision = resolve_precision(config.bf16, device)
     machine = machine_info(device, precision)
     log.info("precision %s: %s (%s, %d threads)", precision.name, precision.reason, machine["cpu"], machine["threads"])
@@ -227,7 +231,7 @@ def train(
         state["wall_s"] = wall_before + time.perf_counter() - t_session
         if cpu_before is not None:
             state["cpu_s"] = cpu_before + time.process_time() - cpu_session
-        save_checkpoint(ckpt_path, model, optimizer, config, state, sampler=sampler, curve=curve)
+        save_checkpoint(ckpt_path, model, optimizer, config, state, sampler=sampler, curve=curve, dataset=data_facts)
         _write_curve(out / LOSS_CURVE, curve)
 
     with _stop_on_signals(handle_signals) as signals:
@@ -335,7 +339,9 @@ def _restore(saved: dict, config: TrainConfig, model, optimizer, sampler: Contex
     state = {"wall_s": 0.0, "cpu_s": None, **saved["state"]}  # cpu_s: None for a checkpoint older than it (unknown)
     if "sampler_rng" in saved:
         sampler.rng.bit_generator.state = json.loads(saved["sampler_rng"])
-        torch.set_rng_state(saved["torch_rng"])
+        torch.set_rng_state(saved["torch_rng"].cpu())  # loaded onto the training's device; a random state lives on the CPU
+        if "cuda_rng" in saved and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all([rng.cpu() for rng in saved["cuda_rng"]])
     else:  # a checkpoint from before mid-epoch resume: a fresh stream, as those runs did
         sampler.rng = np.random.default_rng(config.seed + state["step"])
     curve = [tuple(row) for row in saved["curve"].tolist()] if "curve" in saved else []
@@ -344,13 +350,19 @@ def _restore(saved: dict, config: TrainConfig, model, optimizer, sampler: Contex
 
 
 def save_checkpoint(path: Path, model, optimizer, config: TrainConfig, state: dict, *,
-                    sampler: ContextWindowSampler | None = None, curve: list | None = None) -> None:
-    """Atomically: a temporary file in the same directory, then rename over the old checkpoint."""
+                    sampler: ContextWindowSampler | None = None, curve: list | None = None, dataset: dict | None = None) -> None:
+    """Atomically: a temporary file in the same directory, then rename over the old checkpoint. With the
+    random states (the sampler's, torch's and, once CUDA has run, CUDA's: dropout on a GPU draws there)
+    and the facts of the ``dataset`` it trains on, a resume continues the very run."""
     payload = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "config": json.dumps(config_to_json(config)),
                "state": dict(state)}
     if sampler is not None:
         payload["sampler_rng"] = json.dumps(sampler.rng.bit_generator.state)
         payload["torch_rng"] = torch.get_rng_state()
+        if torch.cuda.is_available() and torch.cuda.is_initialized():
+            payload["cuda_rng"] = torch.cuda.get_rng_state_all()
+    if dataset is not None:
+        payload["dataset"] = json.dumps(dataset)
     if curve is not None:
         payload["curve"] = torch.tensor(curve, dtype=torch.float64).reshape(-1, len(CURVE_COLUMNS))
     tmp = path.with_name(f".{path.name}.tmp")

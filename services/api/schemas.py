@@ -21,7 +21,7 @@ from datasets.schema import ACTION_NVEC, CODECS, DEFAULT_CODEC, OBS_SHAPE
 from services.schedules import parse_cron
 from services.sessions import FRAME_BYTES
 from training import config as training_config
-from training.config import BF16_MODES, MAX_BATCH_STEPS, PE_MODES, PRESETS, WARMUP_UNITS, TrainConfig
+from training.config import BF16_MODES, MAX_BATCH_STEPS, MAX_SEED, PE_MODES, PRESETS, WARMUP_UNITS, TrainConfig
 from workers.policy_knobs import INFERENCE_MODES, MAX_TEMPERATURE
 
 
@@ -104,7 +104,7 @@ def _in_one_error(message: str) -> WrapValidator:
 
 
 Target = Annotated[Union[Finite, Literal["auto"]], _in_one_error("a number in [-10000, 10000], or 'auto'")]
-Seed = Integer(ge=0, le=2**31 - 1)
+Seed = Integer(ge=0, le=MAX_SEED)
 Base64 = Annotated[str, Field(json_schema_extra={"format": "byte"})]  # decoded (422 if it is not base64) by the routes
 SubActions = Annotated[list[Integer()], Field(json_schema_extra={  # ranges checked by ActRequest, which names the action
     "minItems": len(ACTION_NVEC), "maxItems": len(ACTION_NVEC),
@@ -202,7 +202,7 @@ class TrainingOverrides(Strict):
     warmup: Optional[Integer(ge=0, le=10_000_000)] = Field(None, description="warmup length, in warmup_unit")
     warmup_unit: Optional[WarmupUnit] = Field(None, description="optimizer steps, or tokens (action labels)")
     epochs: Optional[Integer(ge=1, le=1000)] = Field(None, description="passes over the (capped) dataset")
-    max_timesteps: Optional[Integer(ge=1, le=100_000_000)] = Field(None, description="train on at most this many dataset steps")
+    max_timesteps: Optional[Integer(ge=1, le=100_000_000)] = Field(None, description="an epoch covers at most this many dataset steps (windows come from all of them)")
     sampler_mode: Optional[SamplerMode] = Field(None, description="how context windows are drawn")
     in_memory: Optional[bool] = Field(None, description="load the dataset's frames into memory first")
     bf16: Optional[Bf16Mode] = Field(None, description="bf16 autocast ('auto': where it runs natively)")

@@ -42,7 +42,7 @@ def train_dt(
     warmup: Annotated[Optional[int], typer.Option(help="override: warmup length")] = None,
     warmup_unit: Annotated[Optional[WarmupUnit], typer.Option(help="override: what warmup counts (optimizer steps or action tokens)")] = None,
     epochs: Annotated[Optional[int], typer.Option(help="override: epochs")] = None,
-    max_timesteps: Annotated[Optional[int], typer.Option(help="override: dataset steps used")] = None,
+    max_timesteps: Annotated[Optional[int], typer.Option(help="override: dataset steps an epoch covers at most")] = None,
     sampler_mode: Annotated[Optional[SamplerMode], typer.Option(help="override: context windows")] = None,
     in_memory: Annotated[Optional[bool], typer.Option("--in-memory/--from-shards", help="override: load the frames into memory first, "
                                                       "or read each window from the shards")] = None,

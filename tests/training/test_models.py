@@ -202,6 +202,9 @@ def test_unknown_names_are_refused_with_the_choices():
         preset_config("huge")
     with pytest.raises(ValueError, match="unknown setting 'layers'"):
         preset_config("tiny", layers=3)
+    for seed in (-1, 2**31):  # numpy refuses a negative seed, torch one past 64 bits: each late, in its own words
+        with pytest.raises(ValueError, match=rf"seed must be in \[0, 2147483647\], got {seed}"):
+            preset_config("tiny", seed=seed)
     thesis = preset_config("thesis", variant="msat")
     assert (thesis.model.n_layer, thesis.model.n_head, thesis.model.d_model, thesis.model.context_len) == (8, 8, 128, 60)
     assert (thesis.batch_size, thesis.learning_rate, thesis.warmup, thesis.epochs, thesis.max_timesteps) == (128, 5e-3, 2000, 5, 500_000)

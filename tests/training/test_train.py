@@ -44,6 +44,8 @@ def test_resume_refuses_another_config_and_continues_the_same(expert_data, tmp_p
     proc = run_cli(*base, "--resume", "--batch-size", 8, check=False)
     assert proc.returncode == 2 and "different config" in proc.stderr and "batch_size" in proc.stderr
     run_cli(*base, "--resume", "--epochs", 2, check=False)  # epochs differ too: refused
+    proc = run_cli("train", "--data", expert_data / "train", *base[3:], "--resume", check=False)  # the same config, other data
+    assert proc.returncode == 2 and f"--resume on another dataset than {out / 'model.pt'} was trained on" in proc.stderr, proc.stderr
     saved = torch.load(out / "model.pt", weights_only=True)
     assert saved["state"]["step"] == first
 
