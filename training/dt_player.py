@@ -1,10 +1,12 @@
 """Playing a Decision Transformer: a batched policy that keeps each environment's context.
 
 Return-to-go starts at the target and is decreased by each (scaled) reward; the context is the
-last K steps; the last step holds only the return-to-go and the state. The global timestep fed
-to the model is the context's first step, as in training on dt-atari windows (the original
-code fed the current step at evaluation, unlike in training). Environments whose contexts
-have the same length are run in one forward pass, so no padding ever shifts positions.
+last K steps; the last step holds only the return-to-go and the state. A context is shown to the
+model as its training windows were (``model.windows``, the training's sampler mode):
+* dt-atari: unpadded, and the global timestep fed is the context's first step, as in training (the
+  original code fed the current step at evaluation, unlike in training). Environments whose
+  contexts have the same length are run in one forward pass, so no padding ever shifts positions;
+* episode: left-padded to K, masked, with every step's timestep (as the original's gym code played).
 
 Each frame goes through the CNN once: the context keeps state embeddings, not frames, so a step
 costs one CNN pass (for the new frame) plus one transformer pass. With ``num_envs=1`` this is the
@@ -121,9 +123,16 @@ def act_on_contexts(model: DecisionTransformer, contexts: Sequence[Context], *, 
         a = np.stack([np.concatenate([np.asarray(contexts[j].actions, np.int64).reshape(n - 1, len(ACTION_NVEC)),
                                       np.zeros((1, len(ACTION_NVEC)), np.int64)]) for j in rows])  # (b, n, 4)
         frames = np.stack([np.ascontiguousarray(contexts[j].frames) for j in rows])  # (b, n, 3, 72, 128)
-        t = torch.tensor([[int(contexts[j].timestep)] for j in rows])  # (b, 1)
-        logits = net(torch.tensor(rtg, dtype=torch.float32)[..., None], torch.from_numpy(frames), torch.from_numpy(a), t,
-                     inference=True, last_step_only=True)[:, -1]  # (b, sum of head sizes)
+        inputs = [torch.tensor(rtg, dtype=torch.float32)[..., None], torch.from_numpy(frames), torch.from_numpy(a)]
+        mask = None
+        if _padded(model):  # every step's timestep, the context left-padded to K as the training's episode windows
+            t = torch.tensor([[int(contexts[j].timestep) + k for k in range(n)] for j in rows])  # (b, n)
+            pad = model.cfg.context_len - n
+            inputs = [_left_padded(x, pad) for x in (*inputs, t)]
+            mask = (torch.arange(model.cfg.context_len) >= pad)[None].expand(len(rows), -1)
+        else:
+            inputs.append(torch.tensor([[int(contexts[j].timestep)] for j in rows]))  # (b, 1)
+        logits = net(*inputs, mask, inference=True, last_step_only=True)[:, -1]  # (b, sum of head sizes)
         for row, j in enumerate(rows):  # each context chooses alone: its draw does not depend on the batch
             chosen, probs = choose_actions(model.heads, logits[row:row + 1], contexts[j].greedy, generator)
             out[j] = (chosen[0].tolist(), [p[0].tolist() for p in probs])
@@ -240,11 +249,13 @@ def _through_trace(net: DecisionTransformer, pass_: Callable, args: tuple) -> to
 
 
 def last_step_logits(net: DecisionTransformer, rtg: torch.Tensor, actions: torch.Tensor, timesteps: torch.Tensor,
-                     states: torch.Tensor) -> torch.Tensor:
-    """``net(rtg, None, actions, timesteps, inference=True, states=states, last_step_only=True)``: (b, 1, heads);
-    for a serving copy (:func:`serving_model`) at the full context (every step of an episode past its
-    first ``context_len``), through its traced graph (:func:`_through_trace`)."""
+                     states: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """``net(rtg, None, actions, timesteps, mask, inference=True, states=states, last_step_only=True)``: (b, 1,
+    heads); for a serving copy (:func:`serving_model`) at the full context (every step of an episode past
+    its first ``context_len``) of dt-atari windows, through its traced graph (:func:`_through_trace`)."""
     args = (rtg, actions, timesteps, states)
+    if mask is not None or timesteps.shape[1] != 1:  # episode windows: the traced graph is the dt-atari pass's
+        return net(rtg, None, actions, timesteps, mask, inference=True, states=states, last_step_only=True)
     if states.shape[1] != net.cfg.context_len or net not in _SERVING_COPIES:
         return _last_step(net, *args)
     return _through_trace(net, _last_step, args)
@@ -318,14 +329,32 @@ class ContextWindow:
         self._actions[self.end - 1] = action
 
 
-def _stacked_contexts(windows: Sequence[ContextWindow]):
+def _stacked_contexts(windows: Sequence[ContextWindow], padded: bool = False):
     """Context windows of one length -> the forward pass's inputs: returns-to-go (b, L, 1), state
-    embeddings (b, L, C), actions (b, L, 4) and the first timesteps (b, 1); one window's are views."""
+    embeddings (b, L, C), actions (b, L, 4), the first timesteps (b, 1) and no mask; one window's are
+    views. ``padded`` (a model trained on episode windows): each left-padded to K, with every step's
+    timestep (b, K) and the mask (b, K), False on the padding."""
     if len(windows) > 1:
-        return tuple(torch.cat(parts) for parts in zip(*(_stacked_contexts([c]) for c in windows)))
+        parts = zip(*(_stacked_contexts([c], padded) for c in windows))
+        return tuple(None if part[0] is None else torch.cat(part) for part in parts)
     c = windows[0]
     w = c.window()
-    return c.rtg[w][None, :, None], c.states[w][None], c.actions[w][None], c.timesteps[w.start:w.start + 1][None]
+    rtg, states, actions = c.rtg[w][None, :, None], c.states[w][None], c.actions[w][None]
+    if not padded:
+        return rtg, states, actions, c.timesteps[w.start:w.start + 1][None], None
+    pad = c.K - c.len
+    return (*(_left_padded(x, pad) for x in (rtg, states, actions, c.timesteps[w][None])),
+            (torch.arange(c.K) >= pad)[None])
+
+
+def _left_padded(x: torch.Tensor, pad: int) -> torch.Tensor:
+    """(b, L, ...) -> (b, pad + L, ...), zeros before."""
+    return torch.cat([x.new_zeros((x.shape[0], pad, *x.shape[2:])), x], dim=1) if pad else x
+
+
+def _padded(model: DecisionTransformer) -> bool:
+    """Whether ``model``'s contexts are shown left-padded with per-step timesteps (episode windows)."""
+    return model.windows == "episode"
 
 
 class DecisionTransformerPolicy:
@@ -361,8 +390,9 @@ class DecisionTransformerPolicy:
             self._push(i, embedded[j])
         for rows in _rows_by_length([self._contexts[i].len for i in env_indices.tolist()]).values():
             envs = [int(env_indices[j]) for j in rows]
-            rtg, states, a, t = _stacked_contexts([self._contexts[i] for i in envs])
-            logits = self.model(rtg.to(self.device), None, a.to(self.device), t.to(self.device), inference=True, states=states)
+            rtg, states, a, t, mask = _stacked_contexts([self._contexts[i] for i in envs], _padded(self.model))
+            logits = self.model(rtg.to(self.device), None, a.to(self.device), t.to(self.device), inference=True, states=states,
+                                mask=None if mask is None else mask.to(self.device))
             chosen, _ = choose_actions(self.model.heads, logits[:, -1].float().cpu(), self.greedy, self.generator,
                                        probabilities=False)  # (b, 4)
             for row, i, action in zip(rows, envs, chosen.numpy()):
@@ -390,8 +420,8 @@ def act_together(players: Sequence[DecisionTransformerPolicy], obs: np.ndarray, 
     out = np.zeros((len(players), 4), np.int64)
     for rows in _rows_by_length([p._contexts[0].len for p in players]).values():
         group = [players[j] for j in rows]
-        rtg, states, a, t = _stacked_contexts([p._contexts[0] for p in group])
-        logits = last_step_logits(net, rtg, a, t, states)[:, -1].float()  # (b, sum of head sizes)
+        rtg, states, a, t, mask = _stacked_contexts([p._contexts[0] for p in group], _padded(model))
+        logits = last_step_logits(net, rtg, a, t, states, mask)[:, -1].float()  # (b, sum of head sizes)
         # the greedy players' argmaxes in one call (a row's argmax is its own); each other player draws alone
         greedy = choose_actions(model.heads, logits, True, probabilities=False)[0].numpy() if any(p.greedy for p in group) else None
         for row, (j, p) in enumerate(zip(rows, group)):

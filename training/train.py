@@ -199,6 +199,7 @@ def train(
     log.info("precision %s: %s (%s, %d threads)", precision.name, precision.reason, machine["cpu"], machine["threads"])
     torch.manual_seed(config.seed)
     model = DecisionTransformer(config.model).to(device)
+    model.windows = config.sampler_mode  # its players show contexts as these windows
     optimizer = make_optimizer(model, config)
     sampler = ContextWindowSampler(dataset, config.model.context_len, config.batch_size, mode=config.sampler_mode,
                                    seed=config.seed, in_memory=config.in_memory)
@@ -398,6 +399,7 @@ def load_model(path: Path, device: str = "cpu") -> tuple[DecisionTransformer, Tr
         model.load_state_dict(saved["model"])
     except _CHECKPOINT_READ_ERRORS as exc:
         raise _not_a_checkpoint(path, exc) from None
+    model.windows = config.sampler_mode  # its players show contexts as its training windows
     model.eval()
     return model, config
 

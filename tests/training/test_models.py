@@ -250,3 +250,51 @@ def test_policy_with_cached_state_embeddings_equals_the_full_forward(variant):
         policy.observe(1, r[1])
         players[0].observe(0, r[0])
         players[1].observe(0, r[1])
+
+
+def test_a_model_trained_on_episode_windows_is_played_on_episode_windows():
+    """A model trained with sampler mode "episode" saw windows left-padded to K, masked, with every
+    step's timestep; each player (evaluation's, the sessions' ``act_together`` and the stateless
+    ``act_on_context``) must choose what that window's forward pass gives, from the first step on,
+    and that window is not the dt-atari one (unpadded, the first timestep): the logits differ."""
+    import numpy as np
+
+    from training.dt_player import DecisionTransformerPolicy, act_on_context, act_together
+
+    K = 4
+    model = _model("msat", "standard", K=K)
+    model.windows = "episode"
+    policy = DecisionTransformerPolicy(model, num_envs=1, target_return=5.0, greedy=True)
+    player = DecisionTransformerPolicy(model, num_envs=1, target_return=5.0, greedy=True)
+    g = np.random.default_rng(1)
+    frames, rewards, actions, differs = [], [], [], []
+    for t in range(K + 3):
+        obs = g.integers(0, 256, (1, 3, 72, 128), dtype=np.uint8)
+        chosen = policy.act(obs, np.array([0]))
+        np.testing.assert_array_equal(act_together([player], obs), chosen)
+        frames.append(obs[0])
+        lo = max(0, t + 1 - K)
+        rtg = 5.0 - np.concatenate([[0.0], np.cumsum(rewards)])[lo:]
+        stateless, _ = act_on_context(model, np.stack(frames[lo:]), np.array(actions[lo:], np.int64).reshape(-1, 4),
+                                      np.array(rewards[lo:]), target_rtg=float(rtg[0]), timestep=lo)
+        np.testing.assert_array_equal(stateless, chosen[0])
+        pad, n = K - (t + 1 - lo), t + 1 - lo
+        o = torch.zeros(1, K, 3, 72, 128, dtype=torch.uint8)
+        o[0, pad:] = torch.from_numpy(np.stack(frames[lo:]))
+        a = torch.zeros(1, K, 4, dtype=torch.int64)
+        a[0, pad:pad + n - 1] = torch.tensor(np.array(actions[lo:], np.int64).reshape(-1, 4))
+        r = torch.zeros(1, K, 1)
+        r[0, pad:, 0] = torch.tensor(rtg, dtype=torch.float32)
+        ts = torch.zeros(1, K, dtype=torch.int64)
+        ts[0, pad:] = torch.arange(lo, t + 1)
+        with torch.inference_mode():
+            logits = model(r, o, a, ts, torch.arange(K)[None] >= pad, inference=True)[:, -1]
+            atari = model(r[:, pad:], o[:, pad:], a[:, pad:], ts[:, pad:pad + 1], inference=True)[:, -1]
+        differs.append(float((logits - atari).abs().max()))
+        expected = np.stack([p.argmax(-1).numpy() for p in torch.split(logits, (3, 3, 3, 2), -1)], -1)
+        np.testing.assert_array_equal(chosen, expected)
+        actions.append(chosen[0])
+        rewards.append(float(g.normal()))
+        policy.observe(0, rewards[-1])
+        player.observe(0, rewards[-1])
+    assert min(differs[1:]) > 1e-3, differs  # from the second step on (at the first, both see timestep 0)

@@ -195,6 +195,9 @@ class DecisionTransformer(nn.Module):
         self.apply(self._init_weights)
         self.state_encoder.to(memory_format=torch.channels_last)
         self.frozen_first_conv: torch.Tensor | None = None  # see freeze_first_conv
+        # how the training drew its context windows (TrainConfig.sampler_mode, set where a model is trained
+        # or loaded): the players present a context as those windows were (training.dt_player)
+        self.windows = "dt-atari"
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:
