@@ -233,6 +233,8 @@ class Catalog:
         that is missing or is not one is Unreadable, naming it relative to the home."""
         try:
             yield
+        except FileNotFoundError as exc:
+            raise Unreadable(f"model {name!r} cannot be loaded: {self.relative(str(exc.filename))}: missing") from None
         except (OSError, ValueError) as exc:
             raise Unreadable(f"model {name!r} cannot be loaded: {self.relative(str(exc))}") from None
 

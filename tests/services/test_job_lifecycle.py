@@ -71,7 +71,11 @@ def test_a_resumed_training_cancelled_while_queued_frees_its_name(tmp_path, poli
     """In process (the app without its lifespan, so no job starts): a training the last server stop
     interrupted after a checkpoint is resumed as a queued job; cancelling that job frees the name as
     cancelling a running training does, and no later start resumes it."""
-    from fastapi.testclient import TestClient
+    import warnings
+
+    with warnings.catch_warnings():  # Starlette's notice that it would rather drive httpx2: this test needs neither
+        warnings.simplefilter("ignore")
+        from fastapi.testclient import TestClient
 
     from services.api.app import create_app, resume_trainings
     from services.settings import Settings
@@ -166,7 +170,8 @@ def test_a_broken_manifest_or_card_does_not_take_a_listing_down(api, server, dat
             for route, request in (("/v1/sessions", {"model": "hollow"}), ("/v1/analyses", {"model": "hollow"}),
                                    ("/v1/act", {"model": "hollow", "frames": [frame], "actions": []})):
                 r = api.post(route, json=request)
-                assert r.status_code == 409 and "model 'hollow' cannot be loaded: models/hollow/model.pt" in r.text, (route, r.text)
+                why = "not a checkpoint written by `corridor train`" if damage != "missing" else "missing"
+                assert r.status_code == 409 and f"model 'hollow' cannot be loaded: models/hollow/model.pt: {why}" in r.text, (route, r.text)
         for text in (api.get("/v1/datasets").text, api.get("/v1/models").text, api.get("/v1/datasets/nulls").text,
                      api.get("/v1/datasets/gappy").text):
             assert str(home) not in text  # no server path in a response
