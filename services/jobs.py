@@ -118,6 +118,7 @@ class _Running:
     result_ref: object
     kind: str
     cancelled: bool = False
+    stop_by: float | None = None  # a cooperative job asked to stop is killed if still running then (monotonic)
     progress_ref: object = None  # the progress call in flight, if any
     progress: dict | None = None  # the latest progress read
 
@@ -125,8 +126,9 @@ class _Running:
 class JobManager:
     def __init__(self, store: Store, *, max_running: int, poll_s: float, actor_options: Callable[[str, dict], dict] | None = None,
                  on_finished: Callable[[dict, dict], None] | None = None, on_success: Callable[[dict, dict], None] | None = None,
-                 home: Path | None = None):
+                 home: Path | None = None, cancel_grace_s: float = 120.0):
         self.store = store
+        self.cancel_grace_s = cancel_grace_s  # how long a cancelled cooperative job may take to stop before it is killed
         self.home = Path(home) if home is not None else Path.cwd()  # errors name files relative to it
         self.max_running = max_running
         self.poll_s = poll_s
@@ -149,7 +151,8 @@ class JobManager:
 
     def cancel(self, job_id: str) -> dict:
         """A queued job is cancelled at once (and ``on_finished`` runs for it, as for any job that
-        ends: a resumed training's name is freed); a running one is asked to stop, or killed."""
+        ends: a resumed training's name is freed); a running one is asked to stop (a rollout or a
+        training, killed if it has not stopped ``cancel_grace_s`` later), or killed."""
         never_started = False
         with self._lock:
             running = self._running.get(job_id)
@@ -159,6 +162,7 @@ class JobManager:
                 running.cancelled = True
                 if running.kind in COOPERATIVE:
                     running.actor.cancel.remote()
+                    running.stop_by = time.monotonic() + self.cancel_grace_s
                 else:
                     ray.kill(running.actor, no_restart=True)
         if never_started:
@@ -258,6 +262,10 @@ class JobManager:
         for job_id, running in items:
             if running.result_ref in ended:
                 self._finish(job_id, running, running.progress)
+            elif running.stop_by is not None and time.monotonic() > running.stop_by:
+                log.warning("job %s was cancelled %.0f s ago and has not stopped: killing it", job_id, self.cancel_grace_s)
+                running.stop_by = None  # its result, an error now, ends it at a later poll
+                self._kill(job_id, running)
 
     def _finish(self, job_id: str, running: _Running, progress: dict | None) -> None:
         try:

@@ -79,6 +79,10 @@ class Settings(BaseSettings):
     """how long a session step (or /v1/act) may wait for concurrent ones of its model to share its forward pass"""
     job_poll_s: float = Field(0.5, gt=0)
     """how often the server reads a running job's progress"""
+    job_cancel_grace_s: float = Field(120.0, gt=0)
+    """how long a cancelled rollout or training may take to stop cleanly (commit its episodes, write its
+    checkpoint) before its process is killed: one whose actor never started (waiting for a GPU the
+    cluster lacks) or that hangs would otherwise hold its running slot for good"""
 
     @model_validator(mode="after")
     def _evaluations_within_the_request_limit(self) -> "Settings":

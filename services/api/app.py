@@ -313,6 +313,7 @@ def create_app(settings: Settings) -> FastAPI:
             log.info("training %s %s: model name %r free again", job["id"], job["state"], job["params"]["name"])
 
     jobs = JobManager(store, max_running=settings.max_running_jobs, poll_s=settings.job_poll_s, home=settings.home,
+                      cancel_grace_s=settings.job_cancel_grace_s,
                       actor_options=actor_options, on_finished=on_finished, on_success=on_success)
     from hardware import native_cpu_bf16  # lazy: imports torch
 

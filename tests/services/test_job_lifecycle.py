@@ -105,6 +105,27 @@ def test_a_resumed_training_cancelled_while_queued_frees_its_name(tmp_path, poli
     assert store.jobs("training", state="queued") == []
 
 
+def test_a_cancelled_training_that_never_starts_is_killed_after_the_grace_and_frees_its_slot(tmp_path, policy_registry,
+                                                                                             random_dataset):
+    """A training whose actor waits for a GPU this cluster lacks never gets to stop itself: after
+    job_cancel_grace_s the cancel kills it, so it ends cancelled and frees its name and its running slot."""
+    shutil.copytree(random_dataset, tmp_path / "home" / "datasets" / "d")
+    srv = Server(tmp_path / "home", policy_registry, training_gpus=1, job_cancel_grace_s=1).start()
+    try:
+        with srv.client(WRITE) as api:
+            r = api.post("/v1/trainings", json={"dataset": "d", "preset": "tiny", "name": "waiting"})
+            assert r.status_code == 202, r.text
+            job = wait_for(api, f"/v1/trainings/{r.json()['id']}", done=lambda b: b["state"] == "running", timeout=30)
+            assert api.delete(f"/v1/trainings/{job['id']}").status_code == 200
+            job = wait_for(api, f"/v1/trainings/{job['id']}", timeout=30)
+            assert job["state"] == "cancelled" and job["error"] == "cancelled: the job's process was stopped", job
+            assert not (srv.home / "models" / "waiting").exists()
+            assert 'corridor_jobs{kind="training",state="running"}' not in api.get("/metrics").text  # its slot is free
+        assert "has not stopped: killing it" in srv.log.read_text()
+    finally:
+        srv.kill()
+
+
 def test_a_failed_training_records_its_root_cause_relative_to_home_and_frees_its_name(api, server, data):
     bad = server.home / "datasets" / "d2"
     shutil.copytree(server.home / "datasets" / data, bad)
