@@ -7,6 +7,7 @@ rendered with the HTML fragment that shows it.
 
 from __future__ import annotations
 
+import math
 from html import escape
 
 import numpy as np
@@ -85,9 +86,30 @@ def histogram(values, title: str, xlabel: str, bins: int = 20) -> str:
     return _frame(title, xlabel, bars + ticks, "histogram")
 
 
+MAX_LINE_POINTS = 400  # a series drawn with more is thinned to this many (a thesis-preset loss curve has ~20k steps)
+MAX_DOTS = 50  # points are marked with dots only up to this many
+
+
+def _drawable(xs, ys) -> tuple[list[float], list[float], bool]:
+    """The finite points of a series (a diverged loss is inf or NaN), thinned to MAX_LINE_POINTS
+    evenly spaced ones with the last kept: the page that polls a running job's curve every second
+    stays a few KB. -> (xs, ys, whether any point was not finite)."""
+    pts = [(float(x), float(y)) for x, y in zip(xs, ys) if math.isfinite(x) and math.isfinite(y)]
+    dropped = len(pts) < min(len(xs), len(ys))
+    if len(pts) > MAX_LINE_POINTS:
+        keep = np.unique(np.linspace(0, len(pts) - 1, MAX_LINE_POINTS).round().astype(int))
+        pts = [pts[i] for i in keep]
+    return [p[0] for p in pts], [p[1] for p in pts], dropped
+
+
 def lines(series: list[tuple[list[float], list[float], str]], title: str, xlabel: str,
           marks: list[tuple[float, float]] | None = None, ylabel: str = "") -> str:
-    """Line chart of ``(xs, ys, label)`` series; ``marks`` are points drawn as diamonds (e.g. scheduled runs)."""
+    """Line chart of ``(xs, ys, label)`` series; ``marks`` are points drawn as diamonds (e.g. scheduled runs).
+    Points that are not finite are left out (the title says so), and a long series is thinned (``_drawable``)."""
+    drawn = [_drawable(sx, sy) for sx, sy, _ in series]
+    series = [(sx, sy, label) for (sx, sy, _), (_, _, label) in zip(drawn, series)]
+    if any(dropped for *_, dropped in drawn):
+        title += " (values that are not finite left out)"
     xs = [x for s in series for x in s[0]] + [m[0] for m in marks or []]
     ys = [y for s in series for y in s[1]] + [m[1] for m in marks or []]
     if not xs:
@@ -105,7 +127,8 @@ def lines(series: list[tuple[list[float], list[float], str]], title: str, xlabel
     for i, (sx, sy, label) in enumerate(series):
         pts = " ".join(f"{a:.1f},{b:.1f}" for a, b in (px(x, y) for x, y in zip(sx, sy)))
         body += f'<polyline class="line s{i % 6}" points="{pts}"><title>{escape(label)}</title></polyline>'
-        body += "".join(f'<circle class="dot s{i % 6}" cx="{a:.1f}" cy="{b:.1f}" r="2.5"/>' for a, b in (px(x, y) for x, y in zip(sx, sy)))
+        if len(sx) <= MAX_DOTS:
+            body += "".join(f'<circle class="dot s{i % 6}" cx="{a:.1f}" cy="{b:.1f}" r="2.5"/>' for a, b in (px(x, y) for x, y in zip(sx, sy)))
     for x, y in marks or []:
         a, b = px(x, y)
         body += f'<path class="mark" d="M{a:.1f},{b - 5:.1f} l5,5 l-5,5 l-5,-5 z"><title>scheduled</title></path>'

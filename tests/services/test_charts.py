@@ -31,3 +31,18 @@ def test_a_time_axis_reads_in_minutes_hours_or_days_by_its_span():
 
     assert [_time_unit(s)[0] for s in (0, 3600, 7200, 7201, 86400, 172801, 30 * 86400)] == [
         "minutes", "minutes", "minutes", "hours", "hours", "days", "days"]
+
+
+def test_a_diverged_or_long_loss_curve_draws_its_finite_points_thinned():
+    """A loss that went to inf or NaN (a learning rate too high) had made the polled jobs page a 500, or
+    a polyline with "nan" in it; a thesis-preset curve (~20k steps) drew 20k dots into a page fetched
+    every second. Now: the finite points, at most MAX_LINE_POINTS of them, the last one kept."""
+    for losses in ([2.1, 1.9, float("inf"), float("nan")], [float("nan"), 2.0, 1.5], [float("-inf"), 1.0]):
+        svg = charts.lines([(list(range(len(losses))), losses, "loss")], "loss", "step")
+        assert "nan" not in svg and "inf" not in svg.replace("finite", "") and "(values that are not finite left out)" in svg, svg
+    n = 19_531
+    svg = charts.lines([(list(range(1, n + 1)), [1.0 / k for k in range(1, n + 1)], "loss")], "loss", "step")
+    points = re.search(r'<polyline class="line s0" points="([^"]+)"', svg).group(1).split()
+    assert len(points) == charts.MAX_LINE_POINTS and "<circle" not in svg and len(svg) < 20_000, (len(points), len(svg))
+    assert max(_ticks(svg, "middle")) >= 15_000  # the x axis still spans the whole run
+    assert "(no data)" in charts.lines([([0, 1], [float("nan")] * 2, "loss")], "loss", "step")

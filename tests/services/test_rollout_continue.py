@@ -34,6 +34,7 @@ def test_an_interrupted_rollout_continues_into_its_dataset_keeping_what_it_commi
             kept = _digests(data)
             with TrajectoryDataset.open(data) as ds:
                 old_ids = set(ds.episode_ids.tolist())
+            assert f'data-post="/v1/rollouts/{first["id"]}/continue"' in c.get("/ui/fragments/jobs").text  # the dashboard offers it
             r = c.post(f"/v1/rollouts/{first['id']}/continue")
             assert r.status_code == 202, r.text
             # behind it in the queue (one job runs at a time): a rollout cancelled before it started frees
@@ -46,6 +47,8 @@ def test_an_interrupted_rollout_continues_into_its_dataset_keeping_what_it_commi
             assert wait_for(c, f"/v1/rollouts/{writer}")["state"] == "succeeded"
             refused = c.post(f"/v1/rollouts/{unstarted}/continue")  # nothing of that dataset is the cancelled one's
             assert refused.status_code == 409 and f"dataset 'taken' is rollout {writer}'s" in refused.text, refused.text
+            page = c.get("/ui/fragments/jobs").text  # and offers neither that one nor the one continued already
+            assert f"/v1/rollouts/{unstarted}/continue" not in page and f"/v1/rollouts/{first['id']}/continue" not in page
             assert done["state"] == "succeeded" and done["dataset"] == "cont", done
             assert done["steps"] >= 6000 and done["steps_written"] >= done["steps"]
             again = c.post(f"/v1/rollouts/{first['id']}/continue")  # once only

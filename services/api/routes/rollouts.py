@@ -4,6 +4,7 @@ one into its dataset, and list, get and cancel rollouts."""
 from fastapi import APIRouter
 from pydantic import ValidationError
 
+from datasets.manifest import MANIFEST_NAME
 from services.api.deps import (CatalogDep, JobId, JobsDep, SettingsDep, StoreDep, WriteCaller, active_names, check_owner,
                                dataset_not_written_by, errors, job_routes, job_view, submit_named)
 from services.api.schemas import RolloutRequest
@@ -27,6 +28,16 @@ def rollout_view(job: dict | None) -> dict:
 def check_policy(catalog, policy: str) -> None:
     if policy != RANDOM and policy not in catalog.registry.names():
         raise Invalid(f"unknown policy {policy!r}; choose one of {', '.join(catalog.registry.names() + [RANDOM])}", field="policy")
+
+
+def continuable(store, catalog, job: dict) -> bool:
+    """Whether ``job`` is a rollout that may be continued into its dataset: interrupted or cancelled,
+    not continued yet, and its dataset there and its own (what the continue route checks of it, but
+    the request's standing against this server's settings and the caller's token)."""
+    if job["state"] not in ("interrupted", "cancelled") or (job["progress"] or {}).get("continued_by"):
+        return False
+    name = job["params"]["request"]["dataset"]
+    return (catalog.dataset_path(name, exists=False) / MANIFEST_NAME).is_file() and dataset_not_written_by(store, job) is None
 
 
 @router.post("/v1/rollouts", status_code=202, responses=errors(401, 403, 409, 413, 415, 422, 429))

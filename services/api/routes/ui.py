@@ -24,6 +24,7 @@ from jinja2 import Environment, FileSystemLoader, select_autoescape
 from datasets.names import NAME_PATTERN
 from services.api import charts
 from services.api.deps import CatalogDep, JobId, SchedulerDep, SettingsDep, StoreDep, calling_token, owns, read_scope, reading
+from services.api.routes.rollouts import continuable
 from services.api.schemas import AnalysisRequest, EvaluationRequest, RolloutRequest, ScheduleRequest
 from services.errors import NotFound
 from services.policy_factory import DT, RANDOM
@@ -224,7 +225,7 @@ def jobs_fragment(viewer: ViewerDep, store: StoreDep, settings: SettingsDep, cat
                 bar = {"written": min(100.0, 100 * max(p.get("steps_written", 0), p.get("steps", 0)) / target),
                        "committed": min(100.0, 100 * p.get("steps", 0) / target)}
             rows.append({**j, "name": j["params"]["request"].get(key) or j["params"].get(key), "progress_text": _progress_text(j),
-                         "curve": curve, "bar": bar})
+                         "curve": curve, "bar": bar, "continuable": kind == "rollout" and continuable(store, catalog, j)})
             active |= j["state"] in ACTIVE
         groups.append((kind, rows))
     bounds = _bounds(RolloutRequest)  # the request's own bounds, then the server's settings
