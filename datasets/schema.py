@@ -26,6 +26,7 @@ import numpy as np
 
 OBS_SHAPE = (3, 72, 128)
 ACTION_NVEC = (3, 3, 3, 2)  # turn (-, L, R), move (-, F, B), strafe (-, SL, SR), attack (-, A)
+MAX_SEED = 2**31 - 1  # every seed (a rollout's, a training's, an evaluation's) is in [0, MAX_SEED]: what numpy and torch take everywhere
 OBS_CHUNK_FRAMES = 16
 
 STEP_FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {

@@ -15,14 +15,13 @@ import math
 from typing import NamedTuple
 
 from datasets.sampler import SAMPLER_MODES
-from datasets.schema import ACTION_NVEC
+from datasets.schema import ACTION_NVEC, MAX_SEED
 
 BF16_MODES = ("auto", "on", "off")
 WARMUP_UNITS = ("steps", "tokens")  # what warmup counts: optimizer steps, or action labels (the original DT code)
 DEVICES = ("auto", "cpu", "cuda")
 MAX_BATCH_STEPS = 65_536
 """a training batch holds at most this many steps (batch_size x context_len): 1.8 GB of uint8 frames"""
-MAX_SEED = 2**31 - 1  # seeds are in [0, MAX_SEED]: what numpy and torch take on every platform
 
 
 class Tokenizer(NamedTuple):

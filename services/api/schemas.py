@@ -17,11 +17,11 @@ from pydantic_core import InitErrorDetails, PydanticCustomError, core_schema
 
 from datasets.names import NAME_PATTERN
 from datasets.sampler import SAMPLER_MODES
-from datasets.schema import ACTION_NVEC, CODECS, DEFAULT_CODEC, OBS_SHAPE
+from datasets.schema import ACTION_NVEC, CODECS, DEFAULT_CODEC, MAX_SEED, OBS_SHAPE
 from services.schedules import parse_cron
 from services.sessions import FRAME_BYTES
 from training import config as training_config
-from training.config import BF16_MODES, MAX_BATCH_STEPS, MAX_SEED, PE_MODES, PRESETS, WARMUP_UNITS, TrainConfig
+from training.config import BF16_MODES, MAX_BATCH_STEPS, PE_MODES, PRESETS, WARMUP_UNITS, TrainConfig
 from workers.policy_knobs import INFERENCE_MODES, MAX_TEMPERATURE
 
 
