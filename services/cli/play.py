@@ -98,9 +98,10 @@ def _stepper(client, url: str, sid: str, headers: dict, stream: bool):
 
     from services.sessions import encode_stream_step
 
-    try:
-        ws = connect(f"{url.replace('http', 'ws', 1)}/v1/sessions/{sid}/stream", additional_headers=headers, max_size=None)
+    try:  # http(s)://host[/] -> ws(s)://host/v1/...: the URL as given, with or without its trailing slash
+        ws = connect(f"{url.rstrip('/').replace('http', 'ws', 1)}/v1/sessions/{sid}/stream", additional_headers=headers, max_size=None)
     except InvalidStatus as exc:
+        client.delete(f"/v1/sessions/{sid}")  # it would count against the token's sessions until it expired
         fail(f"stream refused: {exc.response.status_code}: {exc.response.body.decode(errors='replace')[:500]}")
     with ws:
         def step(obs, reward):

@@ -143,6 +143,8 @@ def test_every_page_with_a_write_token_then_a_replay_plays_a_submit_error_shows_
     # (each waits for its own words: until the new page is written the last one's error box is still there)
     page.goto(f"{server.url}/ui#nowhere")
     page.wait_for_selector("#main .error-box:has-text('There is no page')")
+    page.goto(f"{server.url}/ui#models/../../../v1/models")  # a page's item, never a path of the server's (it showed /v1/models)
+    page.wait_for_selector("#main .error-box:has-text('There is no page \"models/../')")
     page.goto(f"{server.url}/ui#evaluations/0123456789abcdef")
     page.wait_for_selector("#main .error-box:has-text('no evaluation job with that id')")
     page.goto(f"{server.url}/nowhere")

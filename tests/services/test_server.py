@@ -342,8 +342,8 @@ def test_corridor_play_plays_the_same_episode_over_http_and_over_the_stream(serv
     from harness import CORRIDOR
 
     outputs = {}
-    for transport in ([], ["--stream"]):
-        run = subprocess.run([CORRIDOR, "play", "--url", server.url, "--token", READ, "--model", "tiny-msat", "--target-rtg", "4",
+    for transport, url in (([], server.url), (["--stream"], server.url + "/")):  # a URL as a browser writes it, too
+        run = subprocess.run([CORRIDOR, "play", "--url", url, "--token", READ, "--model", "tiny-msat", "--target-rtg", "4",
                               "--seed", "11", *transport], capture_output=True, text=True, timeout=300)
         assert run.returncode == 0, run.stderr[-2000:]
         outputs[tuple(transport)] = run.stdout.split(", ")[:3]  # "episode 0 (seed 11): return R", "N steps", outcome

@@ -1,6 +1,6 @@
 """The dashboard at ``/ui``: one static page and the HTML fragments it loads.
 
-Server-rendered (Jinja2) fragments and server-side SVG charts, fetched by ~100 lines of plain
+Server-rendered (Jinja2) fragments and server-side SVG charts, fetched by ~190 lines of plain
 JavaScript (``static/app.js``) that send the bearer token as a header: no CDN, no build step, no
 charting library; a page is a few KB. The page asks for a token once and keeps it in
 ``sessionStorage``; it never goes in a URL (media are fetched with the header, as blobs). The

@@ -53,7 +53,8 @@ async function show(refresh = false) {
   logout.hidden = false;
   const route = location.hash.slice(1) || "models";
   for (const a of document.querySelectorAll("nav a[href^='#']")) a.classList.toggle("active", route.split("/")[0] === a.hash.slice(1));
-  if (!PAGES.includes(route.split("/")[0])) {
+  // a page, or one of its items (a dataset's name, a job's id): never a path of its own ("models/../../v1/...")
+  if (!PAGES.includes(route.split("/")[0]) || !/^[a-z]+(\/[a-z0-9][a-z0-9_-]{0,63})?$/.test(route)) {
     main.innerHTML = `<div class="error-box"><b>There is no page "${text(route)}".</b> <p>Pages: ` +
       PAGES.map((p) => `<a href="#${p}">${p}</a>`).join(", ") + "</p></div>";
     return;
@@ -142,7 +143,11 @@ function hydrate(root) {
       if (r.ok) { el.src = URL.createObjectURL(await r.blob()); return; }
       el.insertAdjacentHTML("afterend", await errorHtml(r, `${el.dataset.src} cannot be shown`));
       el.remove();
-    }).catch(() => { /* 401: asked for a token again */ });
+    }).catch((error) => {  // 401: asked for a token again; anything else, the fetch or the download failed
+      if (error.message === "401" || !el.isConnected) return;
+      el.insertAdjacentHTML("afterend", `<div class="error-box"><b>the server did not answer</b> <p>${text(String(error))}</p></div>`);
+      el.remove();
+    });
   }
   for (const button of root.querySelectorAll("[data-cancel], [data-delete]")) {
     button.onclick = async () => {
