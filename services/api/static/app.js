@@ -10,9 +10,10 @@ const logout = document.getElementById("logout");
 
 function token() { return sessionStorage.getItem(KEY); }
 
+const ANSWER_MS = 60000;  // a request unanswered this long fails as "the server did not answer" (a hung server stops no poll silently)
 async function api(url, options = {}) {
   const headers = Object.assign({}, options.headers || {}, { Authorization: "Bearer " + token() });
-  const response = await fetch(url, Object.assign({}, options, { headers }));
+  const response = await fetch(url, Object.assign({ signal: AbortSignal.timeout(ANSWER_MS) }, options, { headers }));
   if (response.status === 401) { sessionStorage.removeItem(KEY); askToken("that token was refused"); throw new Error("401"); }
   return response;
 }
@@ -137,6 +138,10 @@ async function send(control, slot, url, options) {
   }
 }
 
+// After a control's answer: refresh the page it was used on, unless the user has gone to another meanwhile
+// (that page is drawn whole by its hashchange; a refresh would put this page's live parts into it).
+function refreshFrom(route) { if (location.hash === route) show(true); }
+
 function hydrate(root) {
   for (const el of root.querySelectorAll("[data-src]")) {  // media with the bearer header, as object URLs
     api(el.dataset.src).then(async (r) => {
@@ -151,11 +156,11 @@ function hydrate(root) {
   }
   for (const button of root.querySelectorAll("[data-cancel], [data-delete]")) {
     button.onclick = async () => {
-      const url = button.dataset.cancel || button.dataset.delete, slot = slotFor(button, url);
+      const url = button.dataset.cancel || button.dataset.delete, slot = slotFor(button, url), route = location.hash;
       const r = await send(button, slot, url, { method: "DELETE" });
       if (r === null) return;
       slot.innerHTML = r.ok ? "" : await errorHtml(r, "refused");
-      if (r.ok) show(true);
+      if (r.ok) refreshFrom(route);
     };
   }
   for (const f of root.querySelectorAll("form[data-post]")) {
@@ -167,11 +172,11 @@ function hydrate(root) {
         body[k] = f.elements[k].type === "number" ? Number(v) : v;
       }
       // getAttribute: a form's named controls shadow its properties (an input named "dataset" is form.dataset)
-      const url = f.getAttribute("data-post"), slot = slotFor(f, url);
+      const url = f.getAttribute("data-post"), slot = slotFor(f, url), route = location.hash;
       const r = await send(f, slot, url, { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
       if (r === null) return;
       slot.innerHTML = r.ok ? "submitted" : await errorHtml(r, "not submitted");
-      if (r.ok) { clearTimeout(timer); timer = setTimeout(() => show(true), 500); }  // the timer: logging out stops it
+      if (r.ok) { clearTimeout(timer); timer = setTimeout(() => refreshFrom(route), 500); }  // the timer: logging out stops it
     };
   }
 }
