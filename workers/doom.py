@@ -25,6 +25,7 @@ of the same class, registered as ``corridor/DeadlyCorridor-v0``.
 from __future__ import annotations
 
 import importlib.resources
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -110,7 +111,14 @@ class DeadlyCorridor:
         game.set_window_visible(False)
         game.set_mode(vzd.Mode.PLAYER)
         game.set_seed(seed)
-        game.init()
+        # The engine is a child process and inherits this thread's signal mask: started with SIGINT
+        # blocked, a Ctrl-C (sent to the whole process group) reaches only Python, whose handler
+        # stops the rollout cleanly, instead of killing the engines under it (Ray does the same)
+        old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            game.init()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
         buttons = tuple(str(b).split(".")[-1] for b in game.get_available_buttons())
         if buttons != BUTTONS:
             raise RuntimeError(f"scenario buttons {buttons} differ from the expected {BUTTONS}")

@@ -61,11 +61,13 @@ def write_video(obs: list[np.ndarray], actions: list, rewards: list[float], path
     running = np.cumsum(np.asarray(rewards, np.float64))
     images = [annotate(o, i, a, running[i]) for i, (o, a) in enumerate(zip(obs, actions))]
     h, w = images[0].shape[:2]
-    with av.open(str(tmp), mode="w", format="mp4" if path.suffix == ".mp4" else "gif") as container:
-        if path.suffix == ".mp4":
+    mp4 = path.suffix == ".mp4"
+    # faststart is the muxer's (the index before the frames: a browser plays while it downloads), not the encoder's
+    with av.open(str(tmp), mode="w", format="mp4" if mp4 else "gif", options={"movflags": "+faststart"} if mp4 else {}) as container:
+        if mp4:
             stream = container.add_stream("libx264", rate=FPS)
             stream.pix_fmt = "yuv420p"
-            stream.options = {"crf": "23", "preset": "veryfast", "movflags": "+faststart"}
+            stream.options = {"crf": "23", "preset": "veryfast"}
         else:
             stream = container.add_stream("gif", rate=FPS)
             stream.pix_fmt = "rgb8"

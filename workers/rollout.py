@@ -9,7 +9,7 @@ to the machine, object store capped, dashboard off) or on the cluster at ``addre
 * A worker that dies (a Ray error) loses only its open shard. A shard it had closed but not yet
   reported is read back and committed, so nothing whole is lost. It is replaced by a new
   incarnation (a new seed stream and new shard slots) with the rest of its quota. Application
-  errors go back to the caller.
+  errors go back to the caller, once the shards closed until then are committed.
 * Cancellation is cooperative: set ``stop`` and every worker closes its open shard with the whole
   episodes it has; they are committed, the episodes in progress are dropped.
 * A ``continues`` config adds to an interrupted rollout's dataset instead of creating one: what
@@ -22,6 +22,7 @@ import dataclasses
 import logging
 import os
 import re
+import signal
 import socket
 import threading
 import time
@@ -33,13 +34,12 @@ import numpy as np
 from datasets import DatasetWriter, ShardInfo
 from datasets.writer import read_closed_shard, remove_temporaries, shard_file_name
 from workers.env import env_manifest
-from workers.rollout_config import RolloutConfig
+from workers.rollout_config import RolloutConfig, quotas
 from workers.rollout_worker import (
     PolicySpec,
     RolloutWorker,
     incarnation_of_slot,
     policy_spec,
-    quotas,
     slots_of,
     stream_of,
     worker_args,
@@ -60,10 +60,10 @@ class RolloutProgress:
     steps_written: int = 0  # written by live workers, committed or not
     episodes: int = 0
     shards: int = 0
-    returns: list[float] = dataclasses.field(default_factory=list)
+    returns: list[float] = dataclasses.field(default_factory=list)  # of the committed episodes
     restarts: int = 0
     lost_steps: int = 0  # whole-episode steps in the open shards of workers that died
-    adopted_shards: int = 0  # shards a dead worker had closed but not reported, committed by the coordinator
+    adopted_shards: int = 0  # shards a worker had closed but not reported (it died, or the job failed), committed by the coordinator
     cancelled: bool = False
     started: float = dataclasses.field(default_factory=time.time)
     worker_pids: dict[int, int] = dataclasses.field(default_factory=dict)  # the live workers' processes (a done one leaves)
@@ -123,7 +123,10 @@ def roll_out(
     if not config.continues:
         DatasetWriter.check_new(config.out)  # refused before Ray starts
     # Ray is joined before anything is written: a cluster that is not there leaves no empty dataset behind
+    sigterm = signal.getsignal(signal.SIGTERM)
     started = config.workers > 0 and ensure_ray(config.address)
+    if sigterm is not None and signal.getsignal(signal.SIGTERM) is not sigterm and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, sigterm)  # ray.init made SIGTERM sys.exit: the caller's (the CLI's clean stop) stands
     try:
         return _roll_out(config, spec, on_progress, stop or threading.Event())
     finally:
@@ -147,6 +150,7 @@ def _roll_out(config: RolloutConfig, spec: PolicySpec, on_progress, stop: thread
             progress.steps += info.steps
             progress.episodes += info.episodes
             progress.shards += 1
+            progress.returns += info.returns
 
     remaining = config.steps - progress.steps
     if remaining <= 0:
@@ -183,11 +187,10 @@ def _run_in_process(config, spec, progress, commit, on_progress, stop, remaining
             report = worker.run_chunk(config.chunk_steps)
             commit(report.shards)
             progress.steps_written = before + report.steps_written
-            progress.returns += report.returns
             if on_progress is not None:
                 on_progress(progress)
     except BaseException:
-        worker.abort()
+        commit(worker.abort())  # the shards it closed hold whole episodes
         raise
 
 
@@ -285,8 +288,8 @@ def _run_on_ray(config, spec, dataset, progress, commit, on_progress, stop, rema
         st.pid_ref, st.node_ref = st.actor.pid.remote(), st.actor.node_id.remote()
         in_flight[st.actor.run_chunk.remote(config.chunk_steps)] = st
 
-    def bury(st: _WorkerState, exc: Exception) -> None:
-        """A dead incarnation: commit the shards it closed but did not report, drop its open one."""
+    def adopt(st: _WorkerState) -> None:
+        """Commit the shards ``st``'s incarnation closed but did not report (whole episodes)."""
         listed = {s.file for s in dataset.manifest.shards}
         for slot in st.slots:
             path = Path(config.out) / shard_file_name(slot)
@@ -295,7 +298,11 @@ def _run_on_ray(config, spec, dataset, progress, commit, on_progress, stop, rema
                 commit([info])
                 st.committed += info.steps
                 progress.adopted_shards += 1
-                log.warning("committed %s, closed by dead worker %d before it could report it", path.name, st.index)
+                log.warning("committed %s, closed by worker %d before it could report it", path.name, st.index)
+
+    def bury(st: _WorkerState, exc: Exception) -> None:
+        """A dead incarnation: commit the shards it closed but did not report, drop its open one."""
+        adopt(st)
         if st.committed > st.written:  # adopted steps it had not reported as written yet
             progress.steps_written += st.committed - st.written
         lost = max(st.written - st.committed, 0)
@@ -345,7 +352,6 @@ def _run_on_ray(config, spec, dataset, progress, commit, on_progress, stop, rema
                     shards, done = result.shards, result.done
                     progress.steps_written += st.base + result.steps_written - st.written
                     st.written = st.base + result.steps_written
-                    progress.returns += result.returns
                 commit(shards)
                 st.committed += sum(s.steps for s in shards)
                 if st.pid_ref is not None:
@@ -367,5 +373,6 @@ def _run_on_ray(config, spec, dataset, progress, commit, on_progress, stop, rema
         for st in workers:
             if st.actor is not None:
                 ray.kill(st.actor)
+            adopt(st)  # an error: the shards it closed since its last report are whole
             # the killed actors' open shards were never committed: leave no temporary file behind
             remove_temporaries(config.out, st.slots)

@@ -4,10 +4,19 @@ recipe) and before anything heavy is imported: no torch, no Ray, no ViZDoom here
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
-from datasets.schema import CODECS, DEFAULT_CODEC
+from datasets.schema import CODECS, DEFAULT_CODEC, MAX_SEED
 from workers.policy_knobs import ActionMixing, check_inference_mode
+
+SLOTS_PER_STREAM = 1000  # the shard files one worker incarnation may write: slot = stream * SLOTS_PER_STREAM + seq
+
+
+def quotas(steps: int, workers: int) -> list[int]:
+    """Each worker's quota of steps: ``ceil(steps / workers)``."""
+    per = math.ceil(steps / workers)
+    return [per] * workers
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,6 +66,20 @@ class RolloutConfig:
                 raise ValueError(f"{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
         if self.workers < 0:
             raise ValueError(f"workers must be >= 0, got {self.workers}")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise ValueError(f"seed must be in [0, {MAX_SEED}], got {self.seed}")
+        # every shard a worker closes but its last holds >= shard_steps steps, so its quota needs at most
+        # ceil(quota / shard_steps) shard files, and an incarnation has SLOTS_PER_STREAM of them
+        quota = quotas(self.steps, max(self.workers, 1))[0]
+        if math.ceil(quota / self.shard_steps) > SLOTS_PER_STREAM:
+            raise ValueError(f"shard-steps {self.shard_steps} is too small for {self.steps} steps on {max(self.workers, 1)} "
+                             f"worker(s): a worker writes at most {SLOTS_PER_STREAM} shards; give shard-steps >= "
+                             f"{math.ceil(quota / SLOTS_PER_STREAM)}")
+        if self.policy == "random" and self.mixing != ActionMixing():  # it would ignore them, and the manifest record them
+            given = ", ".join(f"{f.name.replace('_', '-')}={getattr(self.mixing, f.name)}" for f in dataclasses.fields(ActionMixing)
+                              if getattr(self.mixing, f.name) != f.default)
+            raise ValueError(f"policy 'random' plays uniform random actions and takes no mixing knobs (greedy, temperature, "
+                             f"epsilon, episode-epsilons); got {given}: choose an exported policy, or leave them out")
         if self.codec not in CODECS:
             raise ValueError(f"unknown codec {self.codec!r}; choose one of {', '.join(CODECS)}")
         check_inference_mode(self.inference, "inference")

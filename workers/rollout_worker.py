@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
-import math
 import os
 from pathlib import Path
 
@@ -27,9 +26,8 @@ from workers.appo_policy import PolicyInference, load_policy_net, make_batched_p
 from workers.cores import claim_a_core
 from workers.episodes import BatchedEpisodes, episode_seed
 from workers.policy_knobs import ActionMixing
-from workers.rollout_config import RolloutConfig
+from workers.rollout_config import SLOTS_PER_STREAM, RolloutConfig
 
-SLOTS_PER_STREAM = 1000  # shard slot = stream * SLOTS_PER_STREAM + seq
 STREAMS_PER_INCARNATION = 1000  # stream = incarnation * STREAMS_PER_INCARNATION + worker index
 
 
@@ -70,9 +68,8 @@ class PolicySpec:
 
 @dataclasses.dataclass
 class ChunkReport:
-    shards: list[ShardInfo]  # shards closed during this call, to commit
+    shards: list[ShardInfo]  # shards closed during this call, to commit (they carry their episodes' returns)
     steps_written: int  # whole-episode steps this worker has written in all
-    returns: list[float]  # returns of the episodes written during this call
     done: bool
 
 
@@ -109,6 +106,7 @@ class RolloutWorker:
         self.episodes = BatchedEpisodes(num_envs, batched, lambda k: episode_seed(job_seed, self.stream, k))
         self._seq = 0
         self._writer: ShardWriter | None = None
+        self._closed: list[ShardInfo] = []  # closed and not reported yet: whole episodes, to commit even if a step raises
         self.steps_written = 0
         self.done = False
         release_freed_heap()
@@ -128,18 +126,20 @@ class RolloutWorker:
             self._seq += 1
         return self._writer
 
-    def _close(self) -> list[ShardInfo]:
+    def _close(self) -> None:
         writer, self._writer = self._writer, None
         if writer is None:
-            return []
+            return
         if writer.episodes == 0:
             writer.abort()
-            return []
-        return [writer.close()]
+            return
+        self._closed.append(writer.close())
+
+    def _take_closed(self) -> list[ShardInfo]:
+        shards, self._closed = self._closed, []
+        return shards
 
     def run_chunk(self, max_steps: int) -> ChunkReport:
-        shards: list[ShardInfo] = []
-        returns: list[float] = []
         for _ in range(max_steps):
             if self.done:
                 break
@@ -147,36 +147,32 @@ class RolloutWorker:
                 writer = self._open()
                 writer.add_episode(ep.buffer)
                 self.steps_written += ep.length
-                returns.append(ep.episode_return)
                 if self.steps_written >= self.quota:
                     self.done = True  # the episodes still in progress are discarded
                     break
                 if writer.steps >= self.shard_steps:
-                    shards += self._close()
+                    self._close()
         if self.done:
-            shards += self._close()
+            self._close()
             self.episodes.close()
         release_freed_heap()
-        return ChunkReport(shards, self.steps_written, returns, self.done)
+        return ChunkReport(self._take_closed(), self.steps_written, self.done)
 
-    def abort(self) -> None:
-        """An error: drop the open shard (committed shards stand)."""
+    def abort(self) -> list[ShardInfo]:
+        """An error: drop the open shard; returns the shards closed since the last report, to commit
+        (whole episodes; committed shards stand)."""
         if self._writer is not None:
             self._writer.abort()
             self._writer = None
         self.episodes.close()
+        return self._take_closed()
 
     def finish(self) -> list[ShardInfo]:
         """Cancellation: close the open shard with its whole episodes; drop the ones in progress."""
         self.done = True
-        shards = self._close()
+        self._close()
         self.episodes.close()
-        return shards
-
-
-def quotas(steps: int, workers: int) -> list[int]:
-    per = math.ceil(steps / workers)
-    return [per] * workers
+        return self._take_closed()
 
 
 def policy_spec(config: RolloutConfig, registry=None) -> PolicySpec:

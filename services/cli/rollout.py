@@ -65,8 +65,13 @@ def rollout(
         bar.set_postfix(written=progress.steps_written, committed=progress.steps, episodes=progress.episodes,
                         mean_return=f"{progress.mean_return:.2f}")
 
-    stop = threading.Event()
-    previous = signal.signal(signal.SIGINT, lambda *_: stop.set())  # first Ctrl-C: stop cleanly
+    stop, received = threading.Event(), []
+
+    def stop_cleanly(signum, _frame) -> None:  # Ctrl-C or SIGTERM: commit the whole episodes written, then exit
+        received.append(signum)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, stop_cleanly) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         result = roll_out(config, on_progress, stop, registry=reg)
     except ConnectionError as exc:  # --address: no cluster answers there
@@ -76,9 +81,10 @@ def rollout(
     except DatasetError as exc:
         fail(str(exc))
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         bar.close()
     if result.cancelled:
-        fail(f"interrupted: {result.episodes} whole episodes ({result.steps} steps) are committed in {out}", 130)
+        fail(f"interrupted: {result.episodes} whole episodes ({result.steps} steps) are committed in {out}", 128 + int(received[0]))
     typer.echo(f"wrote {result.episodes} episodes, {result.steps} steps in {result.shards} shards to {out} "
                f"(mean return {result.mean_return:.3f}, {result.restarts} worker restarts)")

@@ -59,7 +59,7 @@ def test_a_job_and_a_schedule_belong_to_the_token_that_submitted_them(server):
     """Another write token may see them but neither cancel, continue nor delete them (403 naming why; its
     dashboard offers no such control); the owner may. A job that has ended is not cancelled again: 409 saying how it ended."""
     with server.client() as mine, server.client(OTHER_WRITE) as theirs:
-        r = mine.post("/v1/rollouts", json={"dataset": "owned", "policy": "random", "steps": 200_000, "workers": 0,
+        r = mine.post("/v1/rollouts", json={"dataset": "owned", "policy": "random", "steps": 60_000, "workers": 0,
                                             "envs_per_worker": 1, "shard_steps": 64})
         assert r.status_code == 202, r.text
         job = r.json()["id"]
@@ -128,7 +128,7 @@ def test_a_rollout_asks_for_the_experts_inference_mode_and_its_dataset_records_i
 def test_cancelled_rollout_keeps_whole_committed_episodes(api, server):
     from datasets import TrajectoryDataset, verify_dataset
 
-    r = api.post("/v1/rollouts", json={"dataset": "long", "policy": "random", "steps": 200_000, "workers": 1,
+    r = api.post("/v1/rollouts", json={"dataset": "long", "policy": "random", "steps": 60_000, "workers": 1,
                                        "envs_per_worker": 2, "shard_steps": 64})
     job_id = r.json()["id"]
     wait_for(api, f"/v1/rollouts/{job_id}", done=lambda b: b["steps"] > 0, timeout=120)
@@ -443,7 +443,7 @@ def test_restart_keeps_jobs_and_schedules_and_marks_the_running_job_interrupted(
                                                 "envs_per_worker": 2}).json()
             assert wait_for(c, f"/v1/rollouts/{done['id']}")["state"] == "succeeded"
             sched = c.post("/v1/schedules", json={"model": "random", "cron": "0 3 * * *", "episodes": 2}).json()
-            long = c.post("/v1/rollouts", json={"dataset": "crash", "policy": "random", "steps": 500_000, "workers": 0,
+            long = c.post("/v1/rollouts", json={"dataset": "crash", "policy": "random", "steps": 60_000, "workers": 0,
                                                 "envs_per_worker": 2, "shard_steps": 64}).json()
             wait_for(c, f"/v1/rollouts/{long['id']}", done=lambda b: b["steps"] > 0, timeout=120)
         srv.stop(signal.SIGKILL)  # a crash: no shutdown code runs
@@ -462,7 +462,7 @@ def test_restart_keeps_jobs_and_schedules_and_marks_the_running_job_interrupted(
         with TrajectoryDataset.open(srv.home / "datasets" / "crash") as ds:  # the job reports what the dataset holds
             assert ds.num_steps == crashed["steps"] > 0 and len(ds.episode_lengths) == crashed["episodes"]
         with srv.client() as c:
-            third = c.post("/v1/rollouts", json={"dataset": "graceful", "policy": "random", "steps": 500_000, "workers": 0,
+            third = c.post("/v1/rollouts", json={"dataset": "graceful", "policy": "random", "steps": 60_000, "workers": 0,
                                                  "envs_per_worker": 2, "shard_steps": 64}).json()
             wait_for(c, f"/v1/rollouts/{third['id']}", done=lambda b: b["steps"] > 0, timeout=120)
         proc = srv.proc
@@ -487,7 +487,7 @@ def test_a_killed_job_process_fails_that_job_only(api, server):
 
     import psutil
 
-    r = api.post("/v1/rollouts", json={"dataset": "doomed", "policy": "random", "steps": 200_000, "workers": 0,
+    r = api.post("/v1/rollouts", json={"dataset": "doomed", "policy": "random", "steps": 60_000, "workers": 0,
                                        "envs_per_worker": 2, "shard_steps": 64})
     job_id = r.json()["id"]
     wait_for(api, f"/v1/rollouts/{job_id}", done=lambda b: b["steps"] > 0, timeout=120)

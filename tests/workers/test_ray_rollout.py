@@ -149,6 +149,8 @@ def test_a_shard_closed_by_a_dying_worker_before_it_reported_it_is_committed(tmp
     assert report.ok, report.problems
     assert result.steps >= 1200 and report.steps == result.steps
     assert result.steps_written == result.steps  # adopted steps count as written once, lost ones not at all
+    with TrajectoryDataset.open(out) as ds:  # the mean return is of the committed episodes: adopted ones in, lost ones out
+        assert sorted(result.returns) == pytest.approx(sorted(ds.episode_returns.tolist()))
 
 
 def test_cancel_commits_whole_episodes_only(tmp_path):

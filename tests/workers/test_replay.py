@@ -37,3 +37,19 @@ def test_a_recorded_episode_decodes_to_one_video_frame_per_step(tmp_path):
     assert len(decoded) == 6
     c, h, w = OBS_SHAPE
     assert decoded[0].shape == (STRIP + SCALE * h, SCALE * w, 3)
+    if path.suffix == ".mp4":  # faststart: the index (moov) before the frames (mdat), so a browser plays it while it loads
+        boxes = _top_level_boxes(path.read_bytes())
+        assert boxes.index("moov") < boxes.index("mdat"), boxes
+
+
+def _top_level_boxes(data: bytes) -> list[str]:
+    """The types of an MP4's top-level boxes, in file order (each box: 4-byte big-endian size, 4-byte type)."""
+    boxes, at = [], 0
+    while at + 8 <= len(data):
+        size = int.from_bytes(data[at:at + 4], "big")
+        boxes.append(data[at + 4:at + 8].decode("latin-1"))
+        if size == 1:  # a 64-bit size follows the type
+            size = int.from_bytes(data[at + 8:at + 16], "big")
+        assert size >= 8, (boxes, size)  # 0 (to the end of the file) is not what the muxer writes here
+        at += size
+    return boxes

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import time
 
 import numpy as np
+import pytest
 
 from conftest import CORRIDOR, REPO, run_cli
 from datasets import TrajectoryDataset, verify_dataset
@@ -31,23 +33,47 @@ def test_rollout_writes_whole_episodes_and_is_reproducible(tmp_path):
     assert verify_dataset(tmp_path / "a").ok
 
 
-def test_ctrl_c_keeps_every_committed_episode(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_keeps_every_committed_episode(tmp_path, sig):
+    """Ctrl-C as a terminal sends it, to the whole process group (the vizdoom engines too), and SIGTERM
+    as `kill` sends it, to the process: both stop cleanly, committing every whole episode written."""
     out = tmp_path / "cancelled"
-    proc = subprocess.Popen([*CORRIDOR, "rollout", "--workers", "0", "--steps", "10000000", "--shard-steps", "300", "--out", str(out)],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 60  # Ctrl-C once two shards are closed and the next one is being written
-    while time.time() < deadline and not (len(list(out.glob("shard-*.h5"))) >= 2 and list(out.glob(".shard-*.h5.tmp"))):
-        assert proc.poll() is None, proc.communicate()
-        time.sleep(0.2)
-    assert list(out.glob(".shard-*.h5.tmp")), "no shard was being written after 60 s"
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
-    assert "interrupted" in err
+    proc = subprocess.Popen([*CORRIDOR, "rollout", "--workers", "0", "--steps", "300000", "--shard-steps", "300", "--out", str(out)],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.time() + 60  # Ctrl-C once two shards are closed and the next one is being written
+        while time.time() < deadline and not (len(list(out.glob("shard-*.h5"))) >= 2 and list(out.glob(".shard-*.h5.tmp"))):
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.2)
+        assert list(out.glob(".shard-*.h5.tmp")), "no shard was being written after 60 s"
+        if sig == signal.SIGINT:
+            os.killpg(proc.pid, sig)  # its own session: the group is the CLI and its engines
+        else:
+            proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 128 + sig, err
+        assert "interrupted" in err
+        assert _group_ends(proc.pid), "a vizdoom engine outlived the CLI"
+    finally:
+        if not _group_ends(proc.pid, timeout=0):
+            os.killpg(proc.pid, signal.SIGKILL)
     report = verify_dataset(out)
     assert report.ok, report.problems
     assert report.shards_checked >= 2 and report.episodes > 0
     assert not list(out.glob("*.tmp"))
+
+
+def _group_ends(pgid: int, timeout: float = 10) -> bool:
+    """Whether every process of group ``pgid`` has exited within ``timeout`` seconds."""
+    deadline = time.time() + timeout
+    while True:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return True
+        if time.time() >= deadline:
+            return False
+        time.sleep(0.2)
 
 
 def test_bad_rollout_arguments(tmp_path):
@@ -121,3 +147,56 @@ def test_the_cpu_quota_is_read_from_cgroup_v2_and_v1(tmp_path):
     assert cpu_quota(v1) is None
     (v1 / "cpu" / "cpu.cfs_quota_us").write_text("400000\n")
     assert cpu_quota(v1) == 4.0
+
+
+def test_a_failing_step_commits_the_shards_closed_before_it_and_the_mean_return_is_of_committed_episodes(tmp_path, monkeypatch):
+    """In process: an engine step that raises (the one thing faked here) ends the rollout with the error;
+    the shards closed in the chunk it raised in hold whole episodes and are committed, and the returns
+    reported are those of the committed episodes (none of the dropped open shard's)."""
+    import workers.doom as doom
+    from datasets.manifest import Manifest
+    from workers.rollout import RolloutConfig, roll_out
+
+    step, calls = doom.DeadlyCorridor.step, [0]
+
+    def failing_step(self, action):
+        calls[0] += 1
+        if calls[0] == 510:
+            raise RuntimeError("engine failure")
+        return step(self, action)
+
+    monkeypatch.setattr(doom.DeadlyCorridor, "step", failing_step)
+    out, seen = tmp_path / "failed", []
+    config = RolloutConfig(out=out, steps=10_000, workers=0, envs_per_worker=1, shard_steps=100, chunk_steps=128)
+    with pytest.raises(RuntimeError, match="engine failure"):
+        roll_out(config, on_progress=lambda p: seen.append((p, p.shards)))
+    progress, reported = seen[-1]
+    listed = [s.file for s in Manifest.load(out).shards]
+    assert len(listed) > reported  # the scenario: a shard was closed during the chunk that raised
+    assert sorted(p.name for p in out.glob("shard-*.h5")) == sorted(listed) and not list(out.glob("*.tmp"))
+    report = verify_dataset(out)
+    assert report.ok, report.problems
+    with TrajectoryDataset.open(out) as data:
+        assert progress.episodes == data.num_episodes
+        assert sorted(progress.returns) == pytest.approx(sorted(data.episode_returns.tolist()))
+
+
+def test_a_rollout_config_refuses_what_it_could_not_write():
+    """In process, as the CLI and the REST job build it: a seed out of range, more shards than a worker
+    incarnation has slots for, and mixing knobs for the random policy (it would ignore them)."""
+    from datasets.schema import MAX_SEED
+    from workers.rollout_config import RolloutConfig
+
+    for seed in (-1, MAX_SEED + 1):
+        with pytest.raises(ValueError, match=rf"seed must be in \[0, {MAX_SEED}\], got {seed}"):
+            RolloutConfig(out="x", steps=10, seed=seed)
+    RolloutConfig(out="x", steps=10, seed=MAX_SEED)
+    with pytest.raises(ValueError, match="shard-steps 1000 is too small .* give shard-steps >= 1001"):
+        RolloutConfig(out="x", steps=1_000_001, workers=0, shard_steps=1000)
+    with pytest.raises(ValueError, match="give shard-steps >= 500"):  # ceil(N / W) steps per worker
+        RolloutConfig(out="x", steps=1_000_000, workers=2, shard_steps=499)
+    RolloutConfig(out="x", steps=1_000_000, workers=2, shard_steps=500)
+    for knob in (dict(greedy=True), dict(temperature=0.5), dict(epsilon=0.25), dict(episode_epsilons=[0, 1])):
+        with pytest.raises(ValueError, match=r"policy 'random' .* no mixing knobs \(greedy, temperature, epsilon, episode-epsilons\)"):
+            RolloutConfig.from_knobs(out="x", steps=10, **knob)
+        RolloutConfig.from_knobs(out="x", steps=10, policy="deadly-corridor-appo", **knob)

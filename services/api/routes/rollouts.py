@@ -11,6 +11,7 @@ from services.api.schemas import RolloutRequest
 from services.errors import Conflict, Invalid
 from services.limits import check_rollout
 from services.policy_factory import RANDOM
+from workers.rollout_config import RolloutConfig
 
 router = APIRouter(tags=["rollouts"])
 
@@ -30,6 +31,15 @@ def check_policy(catalog, policy: str) -> None:
         raise Invalid(f"unknown policy {policy!r}; choose one of {', '.join(catalog.registry.names() + [RANDOM])}", field="policy")
 
 
+def check_config(req: RolloutRequest, out) -> None:
+    """The job's config built now, as the job builds it (``services.jobs.rollout_job``): the rules
+    across fields (policy 'random' takes no mixing knobs, shards per worker) refuse the request with its words."""
+    try:
+        RolloutConfig.from_knobs(out=out, **req.model_dump(exclude={"dataset"}))
+    except ValueError as exc:
+        raise Invalid(str(exc)) from None
+
+
 def continuable(store, catalog, job: dict) -> bool:
     """Whether ``job`` is a rollout that may be continued into its dataset: interrupted or cancelled,
     not continued yet, and its dataset there and its own (what the continue route checks of it, but
@@ -46,6 +56,7 @@ def create_rollout(req: RolloutRequest, settings: SettingsDep, catalog: CatalogD
     check_rollout(settings, req.steps, req.workers, req.envs_per_worker)
     check_policy(catalog, req.policy)
     out = catalog.dataset_path(req.dataset, exists=False)
+    check_config(req, out)
     params = {"request": req.model_dump(), **req.model_dump(), "out": str(out), "ray_address": settings.ray_address,
               "registry": str(catalog.registry.root)}
     job_id = submit_named(jobs, store, settings, "rollout", params, "dataset", f"dataset {req.dataset!r}",
@@ -75,6 +86,7 @@ def continue_rollout(job_id: JobId, settings: SettingsDep, catalog: CatalogDep, 
     try:
         check_rollout(settings, req.steps, req.workers, req.envs_per_worker)
         check_policy(catalog, req.policy)
+        check_config(req, catalog.dataset_path(req.dataset, exists=False))
     except Invalid as exc:
         raise Conflict(stale + str(exc)) from None
     catalog.dataset_path(req.dataset)  # 404 if it never got a manifest
