@@ -66,7 +66,7 @@ def test_a_request_is_validated_without_torch_or_ray():
     cards) imports neither torch, Ray nor the environment (ViZDoom, Gymnasium), so a bad request is
     refused at once, not after ~2 s of imports."""
     code = ("import sys; from workers.rollout_config import RolloutConfig; from workers.policy_registry import PolicyRegistry; "
-            "RolloutConfig.from_knobs(out='x', steps=10, episode_epsilons=(0.0, 1.0)); PolicyRegistry().names(); "
+            "RolloutConfig.from_knobs(out='x', steps=10, policy='deadly-corridor-appo', episode_epsilons=(0.0, 1.0)); PolicyRegistry().names(); "
             "print(sorted(m for m in ('torch', 'ray', 'vizdoom', 'gymnasium') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True).stdout
     assert out.strip() == "[]", out
