@@ -121,6 +121,7 @@ class DeadlyCorridor:
             signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
         buttons = tuple(str(b).split(".")[-1] for b in game.get_available_buttons())
         if buttons != BUTTONS:
+            game.close()  # its engine runs already
             raise RuntimeError(f"scenario buttons {buttons} differ from the expected {BUTTONS}")
         return game
 

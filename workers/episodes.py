@@ -88,8 +88,12 @@ class BatchedEpisodes:
         self._index = np.zeros(num_envs, np.int64)
         self._returns = np.zeros(num_envs, np.float64)
         self._lengths = np.zeros(num_envs, np.int64)
-        for i in range(num_envs):
-            self._start(i)
+        try:
+            for i in range(num_envs):
+                self._start(i)  # starts its engine
+        except BaseException:
+            self.close()  # the engines started before the one that failed: each a process of its own
+            raise
 
     def _start(self, i: int) -> None:
         if self.max_episodes is not None and self.started >= self.max_episodes:

@@ -11,6 +11,7 @@ from datasets.schema import CODECS, DEFAULT_CODEC, MAX_SEED
 from workers.policy_knobs import ActionMixing, check_inference_mode
 
 SLOTS_PER_STREAM = 1000  # the shard files one worker incarnation may write: slot = stream * SLOTS_PER_STREAM + seq
+STREAMS_PER_INCARNATION = 1000  # seed streams of one incarnation, one per worker: stream = incarnation * this + worker index
 
 
 def quotas(steps: int, workers: int) -> list[int]:
@@ -64,8 +65,8 @@ class RolloutConfig:
         for name in ("steps", "envs_per_worker", "shard_steps", "chunk_steps"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
-        if self.workers < 0:
-            raise ValueError(f"workers must be >= 0, got {self.workers}")
+        if not 0 <= self.workers < STREAMS_PER_INCARNATION:  # more would share seed streams and shard slots
+            raise ValueError(f"workers must be in [0, {STREAMS_PER_INCARNATION - 1}], got {self.workers}")
         if not 0 <= self.seed <= MAX_SEED:
             raise ValueError(f"seed must be in [0, {MAX_SEED}], got {self.seed}")
         # every shard a worker closes but its last holds >= shard_steps steps, so its quota needs at most

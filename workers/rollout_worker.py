@@ -26,9 +26,7 @@ from workers.appo_policy import PolicyInference, load_policy_net, make_batched_p
 from workers.cores import claim_a_core
 from workers.episodes import BatchedEpisodes, episode_seed
 from workers.policy_knobs import ActionMixing
-from workers.rollout_config import SLOTS_PER_STREAM, RolloutConfig
-
-STREAMS_PER_INCARNATION = 1000  # stream = incarnation * STREAMS_PER_INCARNATION + worker index
+from workers.rollout_config import SLOTS_PER_STREAM, STREAMS_PER_INCARNATION, RolloutConfig
 
 
 def release_freed_heap() -> None:

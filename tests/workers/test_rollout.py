@@ -182,8 +182,9 @@ def test_a_failing_step_commits_the_shards_closed_before_it_and_the_mean_return_
 
 
 def test_a_rollout_config_refuses_what_it_could_not_write():
-    """In process, as the CLI and the REST job build it: a seed out of range, more shards than a worker
-    incarnation has slots for, and mixing knobs for the random policy (it would ignore them)."""
+    """In process, as the CLI and the REST job build it: a seed out of range, more workers than seed
+    streams, more shards than a worker incarnation has slots for, and mixing knobs for the random
+    policy (it would ignore them)."""
     from datasets.schema import MAX_SEED
     from workers.rollout_config import RolloutConfig
 
@@ -191,6 +192,8 @@ def test_a_rollout_config_refuses_what_it_could_not_write():
         with pytest.raises(ValueError, match=rf"seed must be in \[0, {MAX_SEED}\], got {seed}"):
             RolloutConfig(out="x", steps=10, seed=seed)
     RolloutConfig(out="x", steps=10, seed=MAX_SEED)
+    with pytest.raises(ValueError, match=r"workers must be in \[0, 999\], got 1000"):  # the 1000th would share worker 0's seeds
+        RolloutConfig(out="x", steps=10_000, workers=1000, shard_steps=16)
     with pytest.raises(ValueError, match="shard-steps 1000 is too small .* give shard-steps >= 1001"):
         RolloutConfig(out="x", steps=1_000_001, workers=0, shard_steps=1000)
     with pytest.raises(ValueError, match="give shard-steps >= 500"):  # ceil(N / W) steps per worker
