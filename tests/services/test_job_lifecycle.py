@@ -193,12 +193,18 @@ def test_a_broken_manifest_or_card_does_not_take_a_listing_down(api, server, dat
                 r = api.post(route, json=request)
                 why = "not a checkpoint written by `corridor train`" if damage != "missing" else "missing"
                 assert r.status_code == 409 and f"model 'hollow' cannot be loaded: models/hollow/model.pt: {why}" in r.text, (route, r.text)
+        from datasets import DatasetWriter
+
+        DatasetWriter.create(home / "datasets" / "empty", env={}, policy={"id": "random"}, seeds={})  # a rollout just begun
+        r = api.get("/ui/fragments/datasets/empty")
+        assert r.status_code == 200 and "no episodes yet" in r.text and "nan" not in r.text, r.text
         for text in (api.get("/v1/datasets").text, api.get("/v1/models").text, api.get("/v1/datasets/nulls").text,
                      api.get("/v1/datasets/gappy").text):
             assert str(home) not in text  # no server path in a response
     finally:
         shutil.rmtree(broken)
         shutil.rmtree(gappy)
+        shutil.rmtree(home / "datasets" / "empty", ignore_errors=True)
         shutil.rmtree(home / "models" / "garbled")
         shutil.rmtree(home / "models" / "hollow")
 

@@ -183,7 +183,7 @@ def dataset_fragment(name: Annotated[str, Path(pattern=NAME_PATTERN)], scope: Sc
         summary = catalog.dataset_summary(name)
         with catalog.open_dataset(name) as ds:
             returns, lengths = ds.episode_returns.tolist(), ds.episode_lengths.tolist()
-            actions = cached_analysis(ds)
+            actions = cached_analysis(ds) if len(returns) else None  # none of an empty dataset (a rollout just begun)
     return _page("dataset.html", d=summary, returns=charts.histogram(returns, "episode returns", "return"),
                  lengths=charts.histogram(lengths, "episode lengths", "steps"), actions=actions)
 
