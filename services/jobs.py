@@ -162,7 +162,8 @@ class JobManager:
                 running.cancelled = True
                 if running.kind in COOPERATIVE:
                     running.actor.cancel.remote()
-                    running.stop_by = time.monotonic() + self.cancel_grace_s
+                    if running.stop_by is None:  # the first cancel sets the deadline; another does not put it off
+                        running.stop_by = time.monotonic() + self.cancel_grace_s
                 else:
                     ray.kill(running.actor, no_restart=True)
         if never_started:

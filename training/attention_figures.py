@@ -118,6 +118,9 @@ def analyse(config: AttentionConfig, play: Callable[..., object]) -> dict:
 
     out = check_output_directory(config.out)
     model, cfg = load_model(Path(config.run_dir) / "model.pt")
+    if model.windows != "dt-atari":  # the analysis's forward pass is the dt-atari window's (training.attention)
+        raise ValueError(f"{config.run_dir}: trained on {model.windows} windows; the attention analysis reads dt-atari "
+                         "contexts only (train with --sampler-mode dt-atari to analyse it)")
     if config.heatmap_steps > cfg.model.context_len:
         raise ValueError(f"heatmap-steps {config.heatmap_steps} is longer than the model's context of {cfg.model.context_len} steps")
     out.mkdir(parents=True, exist_ok=True)

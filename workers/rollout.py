@@ -125,8 +125,10 @@ def roll_out(
     # Ray is joined before anything is written: a cluster that is not there leaves no empty dataset behind
     sigterm = signal.getsignal(signal.SIGTERM)
     started = config.workers > 0 and ensure_ray(config.address)
-    if sigterm is not None and signal.getsignal(signal.SIGTERM) is not sigterm and threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, sigterm)  # ray.init made SIGTERM sys.exit: the caller's (the CLI's clean stop) stands
+    if callable(sigterm) and signal.getsignal(signal.SIGTERM) is not sigterm and threading.current_thread() is threading.main_thread():
+        # ray.init made SIGTERM sys.exit: a handler of the caller's own (the CLI's clean stop) stands; without one,
+        # Ray's stays, whose SystemExit still runs the clean-up below (the default action would skip it)
+        signal.signal(signal.SIGTERM, sigterm)
     try:
         return _roll_out(config, spec, on_progress, stop or threading.Event())
     finally:
@@ -373,6 +375,10 @@ def _run_on_ray(config, spec, dataset, progress, commit, on_progress, stop, rema
         for st in workers:
             if st.actor is not None:
                 ray.kill(st.actor)
-            adopt(st)  # an error: the shards it closed since its last report are whole
+        for st in workers:
+            try:
+                adopt(st)  # an error: the shards it closed since its last report are whole
+            except Exception:  # noqa: BLE001 - a damaged shard, or the commit that failed already: the rest still go
+                log.exception("worker %d: its closed shards could not be committed", st.index)
             # the killed actors' open shards were never committed: leave no temporary file behind
             remove_temporaries(config.out, st.slots)

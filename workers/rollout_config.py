@@ -65,8 +65,8 @@ class RolloutConfig:
         for name in ("steps", "envs_per_worker", "shard_steps", "chunk_steps"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
-        if not 0 <= self.workers < STREAMS_PER_INCARNATION:  # more would share seed streams and shard slots
-            raise ValueError(f"workers must be in [0, {STREAMS_PER_INCARNATION - 1}], got {self.workers}")
+        if not 0 <= self.workers <= STREAMS_PER_INCARNATION:  # more: a replacement's stream would be another worker's
+            raise ValueError(f"workers must be in [0, {STREAMS_PER_INCARNATION}], got {self.workers}")
         if not 0 <= self.seed <= MAX_SEED:
             raise ValueError(f"seed must be in [0, {MAX_SEED}], got {self.seed}")
         # every shard a worker closes but its last holds >= shard_steps steps, so its quota needs at most

@@ -306,7 +306,7 @@ def create_app(settings: Settings) -> FastAPI:
                                  seed=req["seed"], dataset=req["dataset"], config=result.get("config"), job=job["id"])
 
     def on_finished(job: dict, result: dict) -> None:
-        if job["kind"] == "rollout" and job["state"] == "failed" and "process died" in (job["error"] or ""):
+        if job["kind"] == "rollout" and any(why in (job["error"] or "") for why in ("process died", "process was stopped")):
             time.sleep(1.0)  # Ray takes the dead coordinator's worker actors down with it
             recover_dataset(store, job)
         if job["kind"] == "training" and job["state"] in ("failed", "cancelled") and catalog.release_run(job["params"]["name"]):

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import run_cli
+from training.config import preset_config
 
 
 @pytest.fixture(scope="module")
@@ -125,3 +126,21 @@ def test_compare_names_a_summary_that_is_damaged(tmp_path):
         with pytest.raises(FileExistsError, match=re.escape(f"--out {out}: {why}; choose a new --out")):
             compare([tmp_path / "cut"], out)  # before any summary is read
     assert (tmp_path / "a-file").read_text() == "kept" and (tmp_path / "written" / "compare.json").read_text() == "kept"
+
+
+def test_a_model_trained_on_episode_windows_is_refused_before_any_episode_is_played(tmp_path):
+    """The analysis recomputes each step's attention on the dt-atari context (unpadded, the first
+    timestep); a model trained on episode windows is played on other inputs (training.dt_player),
+    so its figures would describe a pass it never made: refused, naming why and what trains one."""
+    from training.attention_figures import AttentionConfig, analyse
+    from training.models import DecisionTransformer
+    from training.train import make_optimizer, save_checkpoint
+
+    config = preset_config("tiny", variant="msat", sampler_mode="episode")
+    model = DecisionTransformer(config.model)
+    (tmp_path / "run").mkdir()
+    save_checkpoint(tmp_path / "run" / "model.pt", model, make_optimizer(model, config), config, {"step": 0})
+    played = []
+    with pytest.raises(ValueError, match="trained on episode windows; the attention analysis reads dt-atari contexts only"):
+        analyse(AttentionConfig(tmp_path / "run", "ep", tmp_path / "out", 1.0), lambda *a, **k: played.append(a))
+    assert played == [] and not (tmp_path / "out").exists()

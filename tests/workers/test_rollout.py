@@ -192,8 +192,9 @@ def test_a_rollout_config_refuses_what_it_could_not_write():
         with pytest.raises(ValueError, match=rf"seed must be in \[0, {MAX_SEED}\], got {seed}"):
             RolloutConfig(out="x", steps=10, seed=seed)
     RolloutConfig(out="x", steps=10, seed=MAX_SEED)
-    with pytest.raises(ValueError, match=r"workers must be in \[0, 999\], got 1000"):  # the 1000th would share worker 0's seeds
-        RolloutConfig(out="x", steps=10_000, workers=1000, shard_steps=16)
+    with pytest.raises(ValueError, match=r"workers must be in \[0, 1000\], got 1001"):  # worker 1000's stream: worker 0's next
+        RolloutConfig(out="x", steps=10_000, workers=1001, shard_steps=16)
+    RolloutConfig(out="x", steps=10_000, workers=1000, shard_steps=16)
     with pytest.raises(ValueError, match="shard-steps 1000 is too small .* give shard-steps >= 1001"):
         RolloutConfig(out="x", steps=1_000_001, workers=0, shard_steps=1000)
     with pytest.raises(ValueError, match="give shard-steps >= 500"):  # ceil(N / W) steps per worker

@@ -10,7 +10,7 @@ const logout = document.getElementById("logout");
 
 function token() { return sessionStorage.getItem(KEY); }
 
-const ANSWER_MS = 60000;  // a request unanswered this long fails as "the server did not answer" (a hung server stops no poll silently)
+const ANSWER_MS = 120000;  // a request unanswered this long fails as "the server did not answer" (a hung server stops no poll silently)
 async function api(url, options = {}) {
   const headers = Object.assign({}, options.headers || {}, { Authorization: "Bearer " + token() });
   const response = await fetch(url, Object.assign({ signal: AbortSignal.timeout(ANSWER_MS) }, options, { headers }));
@@ -144,7 +144,7 @@ function refreshFrom(route) { if (location.hash === route) show(true); }
 
 function hydrate(root) {
   for (const el of root.querySelectorAll("[data-src]")) {  // media with the bearer header, as object URLs
-    api(el.dataset.src).then(async (r) => {
+    api(el.dataset.src, { signal: null }).then(async (r) => {  // no time limit: a video may take long to come
       if (r.ok) { el.src = URL.createObjectURL(await r.blob()); return; }
       el.insertAdjacentHTML("afterend", await errorHtml(r, `${el.dataset.src} cannot be shown`));
       el.remove();
