@@ -105,6 +105,14 @@ class Store:
                             (job_id, kind) if kind else (job_id,)).fetchone()
         return _job(row) if row else None
 
+    def newest_started(self, kind: str, request_key: str, value: str) -> dict | None:
+        """The job of ``kind`` that started last among those whose request has ``request_key`` = ``value``
+        (one row read, not every job of the kind)."""
+        with self._conn() as c:
+            row = c.execute("SELECT * FROM jobs WHERE kind = ? AND started IS NOT NULL AND json_extract(params, ?) = ? "
+                            "ORDER BY started DESC LIMIT 1", (kind, f"$.request.{request_key}", value)).fetchone()
+        return _job(row) if row else None
+
     def jobs(self, kind: str | None = None, *, state: str | None = None, schedule_id: str | None = None,
              limit: int = 100) -> list[dict]:
         where, args = [], []

@@ -217,8 +217,7 @@ def dataset_not_written_by(store: Store, job: dict) -> str | None:
     while link is not None and link["id"] not in chain:
         chain.append(link["id"])
         link = store.job(link["params"]["continues"], "rollout") if link["params"].get("continues") else None
-    started = [j for j in store.jobs("rollout", limit=10_000) if j["params"]["request"]["dataset"] == name and j["started"]]
-    writer = max(started, key=lambda j: j["started"], default=None)
+    writer = store.newest_started("rollout", "dataset", name)
     own = "it never started" if not job["started"] else "it wrote an earlier dataset of that name"
     if writer is None:
         return f"no rollout of this server wrote dataset {name!r} ({own})"
