@@ -191,8 +191,9 @@ def train(
     config = resolve_groups(config, dataset)
     saved = _saved_checkpoint(ckpt_path, config, device) if resume else None  # before the sampler reads the data
     data_facts = {"manifest_sha256": dataset.manifest.sha256(), "steps": dataset.num_steps}
-    if saved is not None and "dataset" in saved and json.loads(saved["dataset"]) != data_facts:  # older checkpoints: unknown
-        raise ValueError(f"--resume on another dataset than {ckpt_path} was trained on: {json.loads(saved['dataset'])} (saved), "
+    trained_on = json.loads(saved["dataset"]) if saved is not None and "dataset" in saved else None  # older checkpoints: unknown
+    if trained_on is not None and trained_on != data_facts:
+        raise ValueError(f"--resume on another dataset than {ckpt_path} was trained on: {trained_on} (saved), "
                          f"{data_facts} ({dataset.directory})")
     precision = resolve_precision(config.bf16, device)
     machine = machine_info(device, precision)
